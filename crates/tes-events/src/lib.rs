@@ -1,0 +1,21 @@
+//! Events in, voxel grids out: readers that yield time-ordered stereo windows (DSEC, MVSEC,
+//! AEDAT4, npz/npy), the voxel grid E_t, disparity PNG I/O and the DSEC submission writer.
+//! See docs/events.md.
+
+pub mod aedat4;
+pub mod dsec;
+pub mod error;
+pub mod events;
+pub mod frames;
+pub mod memory;
+pub mod mvsec;
+pub mod png_io;
+pub mod submission;
+pub mod voxel;
+
+pub use error::{Camera, EventsError, Result};
+pub use events::{
+    plan_continuous, plan_windows, Disparity, DropCounts, Events, Schedule, SensorSize, StereoWindow, WindowSource,
+    WindowSpec, Windows,
+};
+pub use voxel::{voxel_grid, VoxelDrops, VoxelGrid, VoxelGridder};
