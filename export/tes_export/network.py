@@ -390,7 +390,7 @@ def load_weights(net: TESNet, path) -> None:
 
     tensors = load_file(str(path))
     own = net.state_dict()
-    missing = sorted(set(own) - set(tensors))
+    missing = sorted(k for k in set(own) - set(tensors) if not k.endswith(_BN_COUNTER))
     unknown = sorted(set(tensors) - set(own))
     wrong = sorted(
         f"{k}: file {list(tensors[k].shape)} vs network {list(own[k].shape)}"
@@ -406,10 +406,16 @@ def load_weights(net: TESNet, path) -> None:
         if wrong:
             parts.append(f"wrong shape {len(wrong)}: {wrong[:8]}")
         raise ValueError(f"weights {path} do not fit network {net.cfg.name}: " + "; ".join(parts))
-    net.load_state_dict(tensors)
+    net.load_state_dict(tensors, strict=False)
+
+
+# BatchNorm's step counter: a training statistic no graph uses, so weight files leave it out.
+_BN_COUNTER = "num_batches_tracked"
 
 
 def save_weights(net: TESNet, path) -> None:
+    """The state dict without BatchNorm step counters: exactly the tensors the ONNX graph uses."""
     from safetensors.torch import save_file
 
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(path))
+    tensors = {k: v.detach().contiguous() for k, v in net.state_dict().items() if not k.endswith(_BN_COUNTER)}
+    save_file(tensors, str(path))

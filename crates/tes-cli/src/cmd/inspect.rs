@@ -1,0 +1,32 @@
+//! `tes inspect PKG|MODEL.onnx [--json]`
+
+use anyhow::Context;
+use std::path::PathBuf;
+use tes_model::inspect::{inspect_converted, inspect_package, render};
+use tes_model::{convert_bytes, Package};
+
+#[derive(clap::Args)]
+pub struct InspectArgs {
+    /// A package directory (verified on load) or an ONNX graph (checked and cut in memory)
+    pub path: PathBuf,
+    /// Print the report as JSON
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: InspectArgs) -> anyhow::Result<()> {
+    let report = if a.path.is_dir() {
+        let pkg = Package::load(&a.path).with_context(|| format!("loading package {}", a.path.display()))?;
+        inspect_package(&pkg)?
+    } else {
+        let bytes = std::fs::read(&a.path).with_context(|| format!("reading {}", a.path.display()))?;
+        let pkg = convert_bytes(&bytes, None, None).with_context(|| format!("checking {}", a.path.display()))?;
+        inspect_converted(&pkg)
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", render(&report));
+    }
+    Ok(())
+}
