@@ -4,7 +4,7 @@
 [--size HxW] [--frames N]`` writes
 
 - ``DIR/model.onnx``: the step graph of docs/contract.md (state as explicit inputs/outputs);
-- ``DIR/weights.safetensors``: the network's weights, named as the graph's initializers;
+- ``DIR/weights.safetensors``: the graph's initializers (torch state-dict names);
 - ``DIR/golden.safetensors``: a deterministic clip through torch, every named tensor per frame.
 
 Everything is written into a temporary directory first and renamed into place.
@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from . import ops
 from .config import TESConfig, load_config, pad_to_multiple
-from .network import STATE_NAMES, State, TESNet, load_weights, save_weights
+from .network import STATE_NAMES, State, TESNet, load_weights
 
 OPSET = 20
 INPUTS = ("voxel_left", "voxel_right") + tuple(f"prev_{s}" for s in STATE_NAMES)
@@ -100,8 +100,12 @@ def _normalise(v: torch.Tensor) -> torch.Tensor:
     return out.unsqueeze(0).contiguous()
 
 
-def run_golden(net: TESNet, clip) -> dict[str, torch.Tensor]:
-    """Run the clip through torch, state carried, recording every named tensor per frame."""
+def run_golden(net: TESNet, clip, light: bool = False) -> dict[str, torch.Tensor]:
+    """Run the clip through torch, state carried, recording every named tensor per frame.
+
+    ``light`` leaves out the cost volumes (5-D tensors with more than one channel), which are
+    nine tenths of the file: a shipped model's golden clip stays a few MB.
+    """
     tensors: dict[str, torch.Tensor] = {}
     state = None
     net.eval()
@@ -118,6 +122,8 @@ def run_golden(net: TESNet, clip) -> dict[str, torch.Tensor]:
         frame["disparity"] = disp
         frame["flow"] = aux["flow"]
         for name, t in frame.items():
+            if light and t.dim() == 5 and t.shape[1] > 1:
+                continue
             tensors[f"f{i:03d}/{name}"] = t.detach().to(torch.float32).contiguous()
     return tensors
 
@@ -192,6 +198,18 @@ def _name_tagged_tensors(model: onnx.ModelProto, tags: list[str]) -> None:
             vi.name = rename[vi.name]
 
 
+def save_graph_weights(model: onnx.ModelProto, path: Path) -> None:
+    """The graph's initializers, by name: what `tes convert --weights` replaces.
+
+    Their names are torch state-dict keys; the file is a subset of the state dict (head 0 is
+    training-only, and the exporter merges tensors that are equal into one initializer).
+    """
+    from onnx import numpy_helper
+    from safetensors.numpy import save_file
+
+    save_file({i.name: numpy_helper.to_array(i).copy() for i in model.graph.initializer}, str(path))
+
+
 def _strip_module_prefix(model: onnx.ModelProto) -> None:
     """Initializers are named ``net.<state_dict key>`` by the wrapper: drop the prefix."""
     rename = {i.name: i.name[len("net."):] for i in model.graph.initializer if i.name.startswith("net.")}
@@ -211,6 +229,7 @@ def export_package_dir(
     size: tuple[int, int] | None = None,
     frames: int = 8,
     seed: int = 0,
+    golden: str = "full",
 ) -> None:
     cfg = load_config(config)
     torch.manual_seed(seed)
@@ -236,12 +255,13 @@ def export_package_dir(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     tmp.chmod(0o755)
     try:
-        export_onnx(net, tmp / "model.onnx", h, w, mode, input_size)
-        save_weights(net, tmp / "weights.safetensors")
+        model = export_onnx(net, tmp / "model.onnx", h, w, mode, input_size)
+        save_graph_weights(model, tmp / "weights.safetensors")
         from safetensors.torch import save_file
 
-        golden = run_golden(net, golden_inputs(cfg, h, w, frames, seed))
+        tensors = run_golden(net, golden_inputs(cfg, h, w, frames, seed), light=golden == "light")
         meta = {
+            "golden": golden,
             "config": cfg.name,
             "frames": str(frames),
             "height": str(h),
@@ -249,7 +269,9 @@ def export_package_dir(
             "bins": str(cfg.bins),
             "max_disp": str(cfg.max_disp),
         }
-        save_file(golden, str(tmp / "golden.safetensors"), metadata=meta)
+        save_file(tensors, str(tmp / "golden.safetensors"), metadata=meta)
+        for f in tmp.iterdir():
+            f.chmod(0o644)  # safetensors writes 0600
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -270,11 +292,13 @@ def main(argv=None) -> int:
     ap.add_argument("--size", help="padded HxW, multiples of 12 (default: the config's padded size)")
     ap.add_argument("--frames", type=int, default=8, help="golden clip length (default 8)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--golden", choices=("full", "light"), default="full",
+                    help="light: leave the cost volumes out of the golden clip (for shipped models)")
     ap.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
     args = ap.parse_args(argv)
     try:
         size = parse_size(args.size) if args.size else None
-        export_package_dir(args.config, args.out, args.weights, args.ops, size, args.frames, args.seed)
+        export_package_dir(args.config, args.out, args.weights, args.ops, size, args.frames, args.seed, args.golden)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
