@@ -1,0 +1,78 @@
+//! Shared by the conformance tests of tes-kernels, tes-ops-ort and tes-ops-tract (included with
+//! `#[path]`): reads the vectors of `custom-ops/testdata`, written by
+//! `python -m tes_export.op_vectors --out custom-ops/testdata` from the torch reference ops.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// `custom-ops/testdata`.
+pub fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../testdata")
+}
+
+/// A named f32 array.
+#[derive(Clone, Debug)]
+pub struct Array {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// Every tensor of `testdata/<name>.safetensors`, keyed by name.
+pub fn load(name: &str) -> BTreeMap<String, Array> {
+    let path = dir().join(format!("{name}.safetensors"));
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| {
+        panic!("{}: {e}; regenerate with `python -m tes_export.op_vectors --out custom-ops/testdata`", path.display())
+    });
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
+    st.tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            assert_eq!(v.dtype(), safetensors::Dtype::F32, "{k}");
+            let data = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            (k, Array { shape: v.shape().to_vec(), data })
+        })
+        .collect()
+}
+
+/// Case names (`K` of `K/<tensor>`) in a vector file.
+pub fn cases(map: &BTreeMap<String, Array>) -> Vec<String> {
+    let mut c: Vec<String> = map.keys().filter_map(|k| k.split_once('/').map(|(a, _)| a.to_string())).collect();
+    c.dedup();
+    c
+}
+
+/// Asserts `|got - want| <= tol` elementwise (NaN only matches NaN).
+pub fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0f32);
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        if g.is_nan() && w.is_nan() {
+            continue;
+        }
+        let e = (g - w).abs();
+        if !(e <= worst.1) {
+            worst = (i, e);
+        }
+    }
+    assert!(
+        worst.1 <= tol,
+        "{what}: max |error| {} > {tol} at {} (got {}, want {})",
+        worst.1,
+        worst.0,
+        got[worst.0],
+        want[worst.0]
+    );
+}
+
+/// The top-left `[.., h, w]` crop of a `[n, c, H, W]` array.
+pub fn crop(a: &Array, h: usize, w: usize) -> Vec<f32> {
+    let [n, c, hh, ww] = a.shape[..] else { panic!("rank 4 expected") };
+    let mut out = Vec::with_capacity(n * c * h * w);
+    for p in 0..n * c {
+        for y in 0..h {
+            out.extend_from_slice(&a.data[(p * hh + y) * ww..][..w]);
+        }
+    }
+    out
+}
