@@ -193,8 +193,19 @@ impl Expansion for TesExpansion {
         for &(a, ax, b, bx) in same {
             s.equals(&inputs[a].shape[ax], &inputs[b].shape[bx])?;
         }
+        // A fixed size is checked only once the dimension is a number: equating it to a symbol
+        // (`flow_K` in an exported graph) fails analysis, and a symbol is checked at evaluation.
         for &(i, ax, size) in fixed {
-            s.equals(&inputs[i].shape[ax], size.to_dim())?;
+            s.given(&inputs[i].shape[ax], move |_, d: TDim| {
+                match d.to_i64() {
+                    Ok(d) if d != size => bail!(
+                        "{}: dimension {ax} of `{}` must be {size}, got {d}",
+                        op.op_name(),
+                        INPUT_NAMES[op as usize][i]
+                    ),
+                    _ => Ok(()),
+                }
+            })?;
         }
         if op == TesOp::Entropy {
             s.equals(&outputs[0].rank, 4)?;
@@ -266,8 +277,7 @@ impl TypedOp for TesOp {
             }
         }
         for &(i, ax, size) in fixed {
-            if let Some(d) = inputs[i].shape[ax].to_i64().ok().filter(|&d| d != size) {
-                let _ = d;
+            if inputs[i].shape[ax].to_i64().is_ok_and(|d| d != size) {
                 bail!("{}: dimension {ax} of `{}` must be {size}, got {:?}", op.op_name(), INPUT_NAMES[op as usize][i], inputs[i].shape);
             }
         }

@@ -95,10 +95,18 @@ fn graphs_the_operators_cannot_run_are_refused_at_load() {
 fn mismatched_shapes_are_an_error_at_run() {
     let m = model("single_spatial_warp.onnx").unwrap();
     let x = arr(&[1, 2, 4, 5], vec![1.0; 40]);
-    for flow_shape in [[1, 2, 4, 6], [1, 3, 4, 5], [2, 2, 4, 5], [1, 2, 5, 4]] {
+    // The graph names N, H, W once for both inputs, so tract itself refuses a clash on those
+    // symbols while setting the inputs (before any node runs; ONNX Runtime leaves that to the
+    // kernel); the two-channel flow is only the kernel's rule.
+    for (flow_shape, needle) in [
+        ([1, 2, 4, 6], "Clashing resolution for expression. W=5 != 6"),
+        ([1, 3, 4, 5], "SpatialWarp: input `flow` must have shape"),
+        ([2, 2, 4, 5], "Clashing resolution for expression. N=1 != 2"),
+        ([1, 2, 5, 4], "Clashing resolution for expression. H=4 != 5"),
+    ] {
         let flow = arr(&flow_shape, vec![0.0; flow_shape.iter().product()]);
         let err = run(&m, &[&x, &flow]).unwrap_err();
-        assert!(format!("{err:?}").contains("SpatialWarp"), "{err:?}");
+        assert!(format!("{err:?}").contains(needle), "{flow_shape:?}: {err:?}");
     }
     let flow3 = arr(&[1, 2, 20], vec![0.0; 40]);
     assert!(run(&m, &[&x, &flow3]).is_err());
@@ -118,7 +126,11 @@ fn mismatched_shapes_are_an_error_at_run() {
     let w = arr(&[1, 2, 4, 5], vec![0.5; 40]);
     let warped = arr(&[1, 2, 2, 4, 5], vec![1.0; 80]);
     let err = run(&m, &[&cost, &warped, &w]).unwrap_err();
-    assert!(format!("{err:?}").contains("EntropyFusion"), "{err:?}");
+    // `cost` and `warped_cost` share D in the graph: tract's clash, as above.
+    assert!(format!("{err:?}").contains("Clashing resolution for expression. D=3 != 2"), "{err:?}");
+    let w3 = arr(&[1, 3, 4, 5], vec![0.5; 60]);
+    let err = run(&m, &[&cost, &cost, &w3]).unwrap_err();
+    assert!(format!("{err:?}").contains("EntropyFusion: input `w` must have shape"), "{err:?}");
 }
 
 #[test]
