@@ -16,11 +16,32 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Check an exported ONNX graph, cut it at its custom ops and write a model package
+    Convert(cmd::convert::ConvertArgs),
+    /// Show a package's (or an ONNX graph's) plan, tensors, op counts, parameters and FLOPs
+    Inspect(cmd::inspect::InspectArgs),
+    /// Score disparity against ground truth (DSEC / MVSEC metrics) or check a DSEC submission
+    Eval(cmd::eval::EvalArgs),
+    /// Run a package over a voxel-grid sequence or event recording: disparity PNGs (x256)
+    Run(cmd::run::RunArgs),
+    /// Latency per subgraph and custom op, FPS and peak memory; PyTorch and onnxruntime-Python too
+    Bench(cmd::bench::BenchArgs),
+    /// The package's golden clip through ort and tract, split and fused, against torch
+    Conformance(cmd::conformance::ConformanceArgs),
+    /// The shipped model on a built-in synthetic sequence: colour disparity beside ground truth, metrics, FPS
+    Demo(cmd::demo::DemoArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
+        Command::Convert(a) => cmd::convert::run(a),
+        Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Run(a) => cmd::run::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::Conformance(a) => cmd::conformance::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

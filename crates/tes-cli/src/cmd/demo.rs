@@ -146,6 +146,9 @@ fn shipped_package(root: &Path) -> Result<PathBuf> {
             std::fs::remove_dir_all(&pkg).with_context(|| format!("removing stale {}", pkg.display()))?;
         }
         eprintln!("converting {} into {}", src.display(), pkg.display());
+        if let Some(parent) = pkg.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
         let opts = tes_model::ConvertOptions { weights: None, golden: Some(src.join("golden.safetensors")) };
         tes_model::convert(&src.join("model.onnx"), &pkg, &opts)?;
     }

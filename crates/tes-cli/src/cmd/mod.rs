@@ -1,1 +1,8 @@
 //! One module per subcommand.
+pub mod eval;
+pub mod convert;
+pub mod inspect;
+pub mod run;
+pub mod bench;
+pub mod conformance;
+pub mod demo;

@@ -1,0 +1,397 @@
+//! `tes run`: a model package over a voxel-grid sequence or an event recording; disparity as
+//! 16-bit PNG (value x 256, as DSEC), optionally colour PNG and .npy, written atomically.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::Args;
+use ndarray::{ArrayD, ArrayViewD, IxDyn};
+use std::path::{Path, PathBuf};
+use tes_events::{SensorSize, WindowSource};
+use tes_runtime::{Backend, Mode, Model, ModelOptions, Stream};
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Model package directory (`tes convert` output)
+    pub package: PathBuf,
+    /// Input: a voxel-grid sequence (`.npy` [T,2,B,H,W], or `.safetensors` with `voxel_left`,
+    /// `voxel_right` [T,B,H,W] and optionally `t_us` [T]), a DSEC sequence folder, an MVSEC
+    /// `*_data.hdf5` (its `*_gt.hdf5` beside it, else the same file), an `.npz` event pair, or
+    /// two AEDAT4 files (`L,R` or `--events L --events-right R`)
+    #[arg(long)]
+    pub events: String,
+    /// Right camera's AEDAT4 file (with `--events` the left one)
+    #[arg(long)]
+    pub events_right: Option<PathBuf>,
+    /// Output directory (must not exist; written to a temporary sibling, then renamed)
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value = "ort")]
+    pub backend: Backend,
+    #[arg(long, default_value = "split")]
+    pub mode: Mode,
+    /// Also write colour-mapped disparity PNGs (color/)
+    #[arg(long)]
+    pub color: bool,
+    /// Also write float32 disparity as .npy (npy/)
+    #[arg(long)]
+    pub npy: bool,
+    /// Write the DSEC benchmark layout for a DSEC test sequence here, then check it
+    #[arg(long)]
+    pub dsec_submission: Option<PathBuf>,
+    /// Intra-op threads (ONNX Runtime and the Rust kernels)
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH)
+    #[arg(long)]
+    pub ort_lib: Option<PathBuf>,
+    /// Window length of event inputs, microseconds
+    #[arg(long, default_value_t = 50_000)]
+    pub window_us: i64,
+}
+
+/// One input frame: both voxel grids `[B,H,W]` and the window's end time.
+struct Frame {
+    left: ArrayD<f32>,
+    right: ArrayD<f32>,
+    t_us: Option<i64>,
+    file_index: Option<u32>,
+}
+
+/// Where frames come from.
+enum Source {
+    Voxels { left: ArrayD<f32>, right: ArrayD<f32>, t_us: Option<Vec<i64>>, next: usize },
+    Events { src: Box<dyn WindowSource>, gridder: tes_events::VoxelGridder, sensor: SensorSize },
+}
+
+impl Source {
+    fn len(&self) -> Option<usize> {
+        match self {
+            Source::Voxels { left, .. } => Some(left.shape()[0]),
+            Source::Events { src, .. } => src.len_hint(),
+        }
+    }
+
+    fn next(&mut self) -> Result<Option<Frame>> {
+        match self {
+            Source::Voxels { left, right, t_us, next } => {
+                if *next >= left.shape()[0] {
+                    return Ok(None);
+                }
+                let i = *next;
+                *next += 1;
+                Ok(Some(Frame {
+                    left: left.index_axis(ndarray::Axis(0), i).to_owned(),
+                    right: right.index_axis(ndarray::Axis(0), i).to_owned(),
+                    t_us: t_us.as_ref().map(|t| t[i]),
+                    file_index: None,
+                }))
+            }
+            Source::Events { src, gridder, sensor } => {
+                let Some(w) = src.next_window()? else { return Ok(None) };
+                let shape = [0usize, sensor.height, sensor.width];
+                let grid = |ev: &tes_events::Events, g: &mut tes_events::VoxelGridder| -> Result<ArrayD<f32>> {
+                    let (v, _) = g.grid(ev, w.t_start_us, w.t_end_us)?;
+                    Ok(ArrayD::from_shape_vec(IxDyn(&[v.bins, shape[1], shape[2]]), v.data)?)
+                };
+                let left = grid(&w.left, gridder)?;
+                let right = grid(&w.right, gridder)?;
+                Ok(Some(Frame { left, right, t_us: Some(w.t_end_us), file_index: w.file_index }))
+            }
+        }
+    }
+}
+
+fn read_npy_f32(path: &Path) -> Result<ArrayD<f32>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let npy = npyz::NpyFile::new(&bytes[..]).with_context(|| format!("{}: not an .npy file", path.display()))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let data: Vec<f32> = npy.into_vec().with_context(|| format!("{}: expected float32 data", path.display()))?;
+    Ok(ArrayD::from_shape_vec(IxDyn(&shape), data)?)
+}
+
+fn read_voxel_safetensors(path: &Path) -> Result<(ArrayD<f32>, ArrayD<f32>, Option<Vec<i64>>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let f32_tensor = |name: &str| -> Result<ArrayD<f32>> {
+        let v = st.tensor(name).map_err(|_| anyhow!("{}: no tensor `{name}` (expected voxel_left, voxel_right [T,B,H,W])", path.display()))?;
+        if v.dtype() != safetensors::Dtype::F32 {
+            bail!("{}: `{name}` is {:?}, expected F32", path.display(), v.dtype());
+        }
+        let data = v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        Ok(ArrayD::from_shape_vec(IxDyn(v.shape()), data)?)
+    };
+    let left = f32_tensor("voxel_left")?;
+    let right = f32_tensor("voxel_right")?;
+    let t = match st.tensor("t_us") {
+        Ok(v) if v.dtype() == safetensors::Dtype::I64 => {
+            Some(v.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+        }
+        Ok(v) => bail!("{}: `t_us` is {:?}, expected I64", path.display(), v.dtype()),
+        Err(_) => None,
+    };
+    Ok((left, right, t))
+}
+
+fn mvsec_gt_path(data: &Path) -> PathBuf {
+    let name = data.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    for (a, b) in [("_data.hdf5", "_gt.hdf5"), ("_data.h5", "_gt.h5")] {
+        if let Some(stem) = name.strip_suffix(a) {
+            let gt = data.with_file_name(format!("{stem}{b}"));
+            if gt.exists() {
+                return gt;
+            }
+        }
+    }
+    data.to_path_buf()
+}
+
+fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Option<(String, tes_events::submission::TestSet)>)> {
+    let size = model.input_size();
+    let sensor = SensorSize { height: size.height as usize, width: size.width as usize };
+    let bins = model.bins();
+    let (first, second): (PathBuf, Option<PathBuf>) = match (&args.events_right, args.events.split_once(',')) {
+        (Some(r), _) => (PathBuf::from(&args.events), Some(r.clone())),
+        (None, Some((l, r))) => (PathBuf::from(l), Some(PathBuf::from(r))),
+        (None, None) => (PathBuf::from(&args.events), None),
+    };
+    let ext = first.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+    let events_source = |src: Box<dyn WindowSource>| -> Result<Source> {
+        let s = src.sensor_size();
+        if s != sensor {
+            bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
+        }
+        Ok(Source::Events { src, gridder: tes_events::VoxelGridder::new(bins, s.height, s.width)?, sensor: s })
+    };
+    if let Some(right) = second {
+        let src = tes_events::aedat4::Aedat4Pair::open(&first, &right, args.window_us)?;
+        return Ok((events_source(Box::new(src))?, None));
+    }
+    if first.is_dir() {
+        let opts = tes_events::dsec::DsecOptions { window_us: args.window_us, ..Default::default() };
+        let seq = tes_events::dsec::DsecSequence::open(&first, &opts)?;
+        let tests = if args.dsec_submission.is_some() {
+            let csv = first.join("test_timestamps.csv");
+            let rows = tes_events::dsec::read_test_csv(&csv)
+                .with_context(|| format!("--dsec-submission needs a DSEC test sequence ({} )", csv.display()))?;
+            let name = first
+                .canonicalize()?
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
+            let mut set = tes_events::submission::TestSet::new();
+            set.insert(name.clone(), rows);
+            Some((name, set))
+        } else {
+            None
+        };
+        return Ok((events_source(Box::new(seq))?, tests));
+    }
+    if args.dsec_submission.is_some() {
+        bail!("--dsec-submission needs a DSEC sequence folder as --events");
+    }
+    let source = match ext.as_str() {
+        "npy" => {
+            let a = read_npy_f32(&first)?;
+            if a.ndim() != 5 || a.shape()[1] != 2 {
+                bail!("{}: shape {:?}, expected [T, 2, B, H, W] (left and right voxel grids)", first.display(), a.shape());
+            }
+            let left = a.index_axis(ndarray::Axis(1), 0).to_owned();
+            let right = a.index_axis(ndarray::Axis(1), 1).to_owned();
+            Source::Voxels { left, right, t_us: None, next: 0 }
+        }
+        "safetensors" => {
+            let (left, right, t_us) = read_voxel_safetensors(&first)?;
+            if left.ndim() != 4 || left.shape() != right.shape() {
+                bail!("{}: voxel_left {:?} and voxel_right {:?} must both be [T, B, H, W]", first.display(), left.shape(), right.shape());
+            }
+            if let Some(t) = &t_us {
+                if t.len() != left.shape()[0] {
+                    bail!("{}: t_us has {} entries for {} frames", first.display(), t.len(), left.shape()[0]);
+                }
+            }
+            Source::Voxels { left, right, t_us, next: 0 }
+        }
+        "h5" | "hdf5" => {
+            let opts = tes_events::mvsec::MvsecOptions { window_us: args.window_us, ..Default::default() };
+            events_source(Box::new(tes_events::mvsec::MvsecSequence::open(&first, &mvsec_gt_path(&first), &opts)?))?
+        }
+        "npz" => {
+            let s = tes_events::memory::npz_sensor_size(&first)?.unwrap_or(sensor);
+            events_source(Box::new(tes_events::memory::open_pair_npz(&first, Some(s), args.window_us)?))?
+        }
+        _ => bail!(
+            "--events {}: expected a .npy / .safetensors voxel sequence, a DSEC folder, an MVSEC .hdf5, an .npz, or two .aedat4 files",
+            first.display()
+        ),
+    };
+    Ok((source, None))
+}
+
+/// A `.npy` (format 1.0) of a little-endian f32 array.
+pub fn write_npy(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
+    let dims = match shape.len() {
+        1 => format!("({},)", shape[0]),
+        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+    };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
+    // Magic (6) + version (2) + header length (2) + header, padded to a multiple of 64.
+    let total = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - total % 64) % 64));
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 4);
+    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for v in data {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Turbo-like colour ramp (polynomial fit of Google's Turbo), `x` in [0, 1].
+pub(crate) fn turbo(x: f32) -> [u8; 3] {
+    let x = x.clamp(0.0, 1.0) as f64;
+    let r = 0.13572138 + x * (4.61539260 + x * (-42.66032258 + x * (132.13108234 + x * (-152.94239396 + x * 59.28637943))));
+    let g = 0.09140261 + x * (2.19418839 + x * (4.84296658 + x * (-14.18503333 + x * (4.27729857 + x * 2.82956604))));
+    let b = 0.10667330 + x * (12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973))));
+    let c = |v: f64| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    [c(r), c(g), c(b)]
+}
+
+fn write_color_png(path: &Path, disp: &ndarray::Array2<f32>, max_disp: f32) -> Result<()> {
+    let (h, w) = disp.dim();
+    let mut rgb = Vec::with_capacity(h * w * 3);
+    for &d in disp.iter() {
+        rgb.extend_from_slice(&if d.is_finite() { turbo(d / max_disp) } else { [0, 0, 0] });
+    }
+    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&rgb)?;
+    Ok(())
+}
+
+/// A staging directory beside `out`, renamed to `out` by `commit`, removed if dropped first.
+pub struct Staging {
+    pub dir: PathBuf,
+    out: PathBuf,
+    done: bool,
+}
+
+impl Staging {
+    pub fn new(out: &Path) -> Result<Staging> {
+        if out.exists() {
+            bail!("{} already exists; choose another --out or remove it", out.display());
+        }
+        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        let name = out.file_name().ok_or_else(|| anyhow!("{} is not a directory path", out.display()))?;
+        let dir = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)?;
+        }
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Staging { dir, out: out.to_path_buf(), done: false })
+    }
+
+    pub fn commit(mut self) -> Result<()> {
+        std::fs::rename(&self.dir, &self.out).with_context(|| format!("renaming into {}", self.out.display()))?;
+        self.done = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+pub fn model_options(mode: Mode, threads: usize, ort_lib: &Option<PathBuf>) -> ModelOptions {
+    ModelOptions { mode, intra_threads: threads.max(1), ort_library: ort_lib.clone(), ..Default::default() }
+}
+
+fn step(stream: &mut Stream, f: &Frame) -> Result<ndarray::Array2<f32>> {
+    let (l, r): (ArrayViewD<f32>, ArrayViewD<f32>) = (f.left.view(), f.right.view());
+    Ok(match f.t_us {
+        Some(t) => stream.step_at(t, l, r)?,
+        None => stream.step(l, r)?,
+    })
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let model = Model::load(&args.package, args.backend, &model_options(args.mode, args.threads, &args.ort_lib))
+        .with_context(|| format!("loading {}", args.package.display()))?;
+    let (mut source, tests) = open_source(&args, &model)?;
+    let staging = Staging::new(&args.out)?;
+    let mut submission = match (&args.dsec_submission, &tests) {
+        (Some(p), Some(_)) => Some(tes_events::submission::SubmissionWriter::create(p)?),
+        _ => None,
+    };
+    for sub in ["disparity"].into_iter().chain(args.color.then_some("color")).chain(args.npy.then_some("npy")) {
+        std::fs::create_dir_all(staging.dir.join(sub))?;
+    }
+    let max_disp = model.config().get("max_disp").and_then(|v| v.as_f64()).unwrap_or(192.0) as f32;
+    let bar = match source.len() {
+        Some(n) => indicatif::ProgressBar::new(n as u64),
+        None => indicatif::ProgressBar::new_spinner(),
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {bar:40} {pos}/{len} frames {per_sec} eta {eta} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut stream = model.stream();
+    let mut timestamps = String::new();
+    let mut i = 0usize;
+    while let Some(frame) = source.next()? {
+        let disp = step(&mut stream, &frame).with_context(|| format!("frame {i}"))?;
+        let (h, w) = disp.dim();
+        let values = disp.as_slice().expect("standard layout");
+        tes_events::png_io::write_u16_png(
+            &staging.dir.join("disparity").join(format!("{i:06}.png")),
+            h,
+            w,
+            &tes_events::png_io::disparity_to_u16(values),
+        )?;
+        if args.color {
+            write_color_png(&staging.dir.join("color").join(format!("{i:06}.png")), &disp, max_disp)?;
+        }
+        if args.npy {
+            write_npy(&staging.dir.join("npy").join(format!("{i:06}.npy")), &[h, w], values)?;
+        }
+        if let (Some(sub), Some((name, _)), Some(fi)) = (submission.as_mut(), &tests, frame.file_index) {
+            sub.write(name, fi, values, h, w)?;
+        }
+        timestamps.push_str(&match frame.t_us {
+            Some(t) => format!("{i} {t}\n"),
+            None => format!("{i}\n"),
+        });
+        i += 1;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if i == 0 {
+        bail!("the input has no frames");
+    }
+    std::fs::write(staging.dir.join("frames.txt"), timestamps)?;
+    staging.commit()?;
+    eprintln!(
+        "wrote {i} frames to {} ({} {}, {} reset(s))",
+        args.out.display(),
+        model.backend().name(),
+        model.mode().name(),
+        stream.resets()
+    );
+    if let (Some(sub), Some((_, set))) = (submission, &tests) {
+        let report = sub.finish(set)?;
+        eprintln!(
+            "DSEC submission {}: {} sequence(s), {} files, checker passed",
+            args.dsec_submission.as_ref().expect("given").display(),
+            report.sequences,
+            report.files
+        );
+    }
+    Ok(())
+}
