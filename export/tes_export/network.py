@@ -214,7 +214,8 @@ def regress_disparity(logits: torch.Tensor, max_disp: int) -> torch.Tensor:
     """Trilinear upsampling of [N,1,D/4,H/4,W/4] logits to [N,1,D,H,W], softmax, soft-argmin."""
     _, _, _, h, w = logits.shape
     up = F.interpolate(logits, size=(max_disp, 4 * h, 4 * w), mode="trilinear", align_corners=False)
-    prob = torch.softmax(up.squeeze(1), dim=1)
+    # up[:, 0], not squeeze(1): torch exports squeeze as an If on the shape, which tract refuses.
+    prob = torch.softmax(up[:, 0], dim=1)
     disp = torch.arange(max_disp, dtype=prob.dtype, device=prob.device).view(1, max_disp, 1, 1)
     return (prob * disp).sum(dim=1)
 
