@@ -14,7 +14,7 @@ use tes_events::{dsec, SensorSize, VoxelGridder, WindowSource};
 use tes_metrics::{DsecEvaluator, MvsecEvaluator};
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
-use super::run::{turbo, Staging};
+use super::run::{turbo, write_rgb_png, Staging};
 
 /// The shipped model the demo runs, relative to the repository root: the exported graph and its
 /// golden clip. Its package (`tes convert`; the graph's weights travel three times in a package,
@@ -124,12 +124,7 @@ fn write_pair_png(path: &Path, pred: &Array2<f32>, gt: Option<&[f32]>, max_disp:
             rgb[(y * width + w + gap + x) * 3..][..3].copy_from_slice(&c);
         }
     }
-    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&rgb)?;
-    Ok(())
+    write_rgb_png(path, width, h, &rgb)
 }
 
 /// The shipped model's package, converted from `models/` when missing or older than the graph.

@@ -263,11 +263,16 @@ fn write_color_png(path: &Path, disp: &ndarray::Array2<f32>, max_disp: f32) -> R
     for &d in disp.iter() {
         rgb.extend_from_slice(&if d.is_finite() { turbo(d / max_disp) } else { [0, 0, 0] });
     }
+    write_rgb_png(path, w, h, &rgb)
+}
+
+/// An 8-bit RGB PNG of `width x height` pixels.
+pub(crate) fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
     let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&rgb)?;
+    enc.write_header()?.write_image_data(rgb)?;
     Ok(())
 }
 
