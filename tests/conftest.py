@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -41,3 +43,15 @@ def tes_binary() -> Path:
     if not path.exists():
         pytest.fail(f"{path} not built: run `cargo build -p tes-cli` (scripts/setup.sh does)")
     return path
+
+
+def cargo_example(name: str, package: str = "tes-events") -> Path:
+    """Builds a crate's example (a test harness) and returns its executable."""
+    cmd = ["cargo", "build", "-p", package, "--example", name, "--message-format=json"]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, f"`{' '.join(cmd)}` failed:\n{r.stderr[-3000:]}"
+    for line in r.stdout.splitlines():
+        m = json.loads(line)
+        if m.get("reason") == "compiler-artifact" and m["target"]["name"] == name and m.get("executable"):
+            return Path(m["executable"])
+    raise AssertionError(f"cargo did not report the {name} executable")

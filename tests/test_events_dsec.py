@@ -27,15 +27,7 @@ T_OFFSET = 5_000_000_000
 BLOSC_ZSTD = hdf5plugin.Blosc(cname="zstd", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE)
 
 
-def cargo_example(name: str) -> Path:
-    cmd = ["cargo", "build", "-p", "tes-events", "--example", name, "--message-format=json"]
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, f"`{' '.join(cmd)}` failed:\n{r.stderr[-3000:]}"
-    for line in r.stdout.splitlines():
-        m = json.loads(line)
-        if m.get("reason") == "compiler-artifact" and m["target"]["name"] == name and m.get("executable"):
-            return Path(m["executable"])
-    raise AssertionError(f"cargo did not report the {name} executable")
+from conftest import cargo_example  # noqa: E402
 
 
 @pytest.fixture(scope="module")

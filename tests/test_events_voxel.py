@@ -21,15 +21,7 @@ sys.path.insert(0, str(ROOT / "export"))
 from tes_export.data import voxel  # noqa: E402
 
 
-def cargo_example(name: str) -> Path:
-    cmd = ["cargo", "build", "-p", "tes-events", "--example", name, "--message-format=json"]
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, f"`{' '.join(cmd)}` failed:\n{r.stderr[-3000:]}"
-    for line in r.stdout.splitlines():
-        m = json.loads(line)
-        if m.get("reason") == "compiler-artifact" and m["target"]["name"] == name and m.get("executable"):
-            return Path(m["executable"])
-    raise AssertionError(f"cargo did not report the {name} executable")
+from conftest import cargo_example  # noqa: E402
 
 
 def reference_grid(x, y, t, p, t0, t1, bins, h, w):
