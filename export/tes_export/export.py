@@ -128,6 +128,25 @@ def run_golden(net: TESNet, clip, light: bool = False) -> dict[str, torch.Tensor
     return tensors
 
 
+def torch_export(module: nn.Module, args, path: Path, mode: str, input_names, output_names) -> list[str]:
+    """``torch.onnx.export`` as every TES graph is exported; returns the tags met, in order."""
+    with ops.export_mode(mode) as tags, warnings.catch_warnings():
+        # Shape checks are Python conditions, constant at a fixed size: the tracer's warnings are noise.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            tuple(args),
+            str(path),
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=list(input_names),
+            output_names=list(output_names),
+            do_constant_folding=False,
+            custom_opsets={ops.TES_DOMAIN: ops.TES_DOMAIN_VERSION} if mode == "tes" else None,
+        )
+        return list(tags)
+
+
 def export_onnx(net: TESNet, path: Path, h: int, w: int, mode: str, input_size: tuple[int, int]) -> onnx.ModelProto:
     cfg = net.cfg
     if not (cfg.feature_warp and cfg.cost_warp and cfg.entropy_fusion):
@@ -135,23 +154,10 @@ def export_onnx(net: TESNet, path: Path, h: int, w: int, mode: str, input_size: 
     net.eval()
     state = net.initial_state(1, h, w)
     args = (torch.zeros(1, cfg.bins, h, w), torch.zeros(1, cfg.bins, h, w), *state.as_tuple())
-    with ops.export_mode(mode) as tags, tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
-        # Shape checks in step() are constants at a fixed size: the tracer's warnings are noise.
-        warnings.simplefilter("ignore")
+    with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"
-        torch.onnx.export(
-            StepGraph(net),
-            args,
-            str(raw),
-            dynamo=False,
-            opset_version=OPSET,
-            input_names=list(INPUTS),
-            output_names=list(OUTPUTS),
-            do_constant_folding=False,
-            custom_opsets={ops.TES_DOMAIN: ops.TES_DOMAIN_VERSION} if mode == "tes" else None,
-        )
+        tags = torch_export(StepGraph(net), args, raw, mode, INPUTS, OUTPUTS)
         model = onnx.load(str(raw))
-        tags = list(tags)
     _name_tagged_tensors(model, tags)
     _strip_module_prefix(model)
     meta = {

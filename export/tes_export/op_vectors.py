@@ -254,21 +254,9 @@ def four_ops_inputs(gen: torch.Generator, c=3, cc=2, d=5, h=6, w=8) -> tuple[tor
 
 
 def export_graph(module: nn.Module, args, path: Path, mode: str, input_names, output_names) -> None:
-    with ops.export_mode(mode), warnings.catch_warnings():
-        # The reference ops' shape checks are Python conditions: constant for a traced graph.
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            module,
-            tuple(args),
-            str(path),
-            dynamo=False,
-            opset_version=OPSET,
-            input_names=list(input_names),
-            output_names=list(output_names),
-            do_constant_folding=False,
-            custom_opsets={ops.TES_DOMAIN: ops.TES_DOMAIN_VERSION} if mode == "tes" else None,
-        )
+    from .export import torch_export
+
+    torch_export(module, args, path, mode, input_names, output_names)
 
 
 class _One(nn.Module):
