@@ -1,11 +1,7 @@
 use rayon::prelude::*;
 
-use crate::{KernelError, Taps, check_len, element_count, output_slots};
-
-/// Columns whose taps and disparity coordinates are computed together (stack buffers).
-const COLS: usize = 64;
-/// Channels per task (see below).
-const CHANNELS: usize = 8;
+use crate::gather::{lerp_gathered, TapRun, Taps, MAX_PLANE};
+use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Cost-volume warping function `W_c` (paper Eq. 3) with the disparity flow of Eq. 2.
 ///
@@ -23,6 +19,11 @@ const CHANNELS: usize = 8;
 ///
 /// A NaN or infinite spatial coordinate, or a NaN disparity coordinate, gives 0; an infinite
 /// disparity coordinate is clamped like any other.
+///
+/// The spatial sample point of Eq. 3 does not depend on `d`, so the trilinear sample is the
+/// linear interpolation along `d` of bilinear samples of whole disparity planes: per band of
+/// rows, each plane is sampled once (4 reads) and each output is a lerp of two of those (2 reads
+/// from the band's buffer), instead of 8 scattered reads per output.
 pub fn cost_volume_warp(
     cost: &[f32],
     cost_shape: [usize; 5],
@@ -37,26 +38,45 @@ pub fn cost_volume_warp(
     if total == 0 {
         return Ok(());
     }
-    let plane = h * w;
-    // One task per (sample, disparity plane, block of CHANNELS channels): the spatial taps and
-    // the disparity coordinate of each pixel are computed once per task and applied to every
-    // channel of the block. Blocks bound the number of input planes a task reads at once
-    // (2 per channel), which keeps large volumes cache- and TLB-friendly.
-    let blocks = c.div_ceil(CHANNELS);
-    let mut slots = output_slots(out, plane, plane, n * d * blocks, CHANNELS, |p, _| {
-        let (ni, ci, di) = (p / (c * d), (p / d) % c, p % d);
-        ((ni * d + di) * blocks + ci / CHANNELS, ci % CHANNELS)
-    });
-    slots.par_chunks_mut(CHANNELS).enumerate().for_each(|(task, outs)| {
-        let (ni, di, block) = (task / (d * blocks), (task / blocks) % d, task % blocks);
-        let s = &sf[ni * 4 * plane..(ni + 1) * 4 * plane];
-        let flow = StereoFlow { dx_left: &s[..plane], dx_right: &s[plane..2 * plane], dy_left: &s[2 * plane..3 * plane] };
-        let c0 = block * CHANNELS;
-        let cost_block = &cost[(ni * c + c0) * d * plane..(ni * c + (c0 + CHANNELS).min(c)) * d * plane];
-        warp_disparity_plane(cost_block, [d, h, w], di, &flow, outs);
-    });
+    if (d + 2).saturating_mul(BAND_ROWS * w) > MAX_PLANE || h * w > MAX_PLANE {
+        return Err(KernelError::ShapeOverflow {
+            shape: cost_shape.to_vec(),
+        });
+    }
+    let out = DisjointOut::new(out);
+    // One task per band of rows of one sample: the band's taps and disparity coordinates are
+    // computed once and applied to every channel; each disparity plane is read band by band.
+    let bands = h.div_ceil(BAND_ROWS);
+    (0..n * bands)
+        .into_par_iter()
+        .for_each_init(BandScratch::default, |scratch, task| {
+            let (ni, band) = (task / bands, task % bands);
+            let plane = h * w;
+            let volumes = &cost[ni * c * d * plane..][..c * d * plane];
+            let s = &sf[ni * 4 * plane..][..4 * plane];
+            let flow = StereoFlow {
+                dx_left: &s[..plane],
+                dx_right: &s[plane..2 * plane],
+                dy_left: &s[2 * plane..3 * plane],
+            };
+            let rows = band * BAND_ROWS..((band + 1) * BAND_ROWS).min(h);
+            let out_band = |ci: usize, di: usize| {
+                // SAFETY: these rows of sample `ni` are this task's band and no other's.
+                unsafe {
+                    out.slice(
+                        (((ni * c + ci) * d + di) * h + rows.start) * w,
+                        rows.len() * w,
+                    )
+                }
+            };
+            warp_band(volumes, [d, h, w], rows.clone(), &flow, scratch, out_band);
+        });
     Ok(())
 }
+
+/// Rows per task: enough that the rows a band's bilinear taps read around it are mostly read
+/// once, few enough that the band's buffers stay in L2.
+const BAND_ROWS: usize = 8;
 
 struct StereoFlow<'a> {
     dx_left: &'a [f32],
@@ -64,60 +84,96 @@ struct StereoFlow<'a> {
     dy_left: &'a [f32],
 }
 
-/// Marks a NaN disparity coordinate (output 0).
-const NO_PLANE: usize = usize::MAX;
+/// Per-task buffers, reused across the bands a worker takes.
+#[derive(Default)]
+struct BandScratch {
+    /// Bilinear taps of each pixel of the band, `[B, W]`.
+    taps: TapRun,
+    /// Index into `sampled` of the lower disparity plane of each `(d, b, w)`; the upper plane is
+    /// one band further.
+    lo: Vec<u32>,
+    /// Weight of the upper plane, `[D, B, W]`.
+    frac: Vec<f32>,
+    /// Bilinear samples of each disparity plane over the band, `[D + 2, B, W]`. The two last
+    /// planes are zeros: plane `D` is the upper neighbour of plane `D - 1` (always with weight 0,
+    /// as the coordinate is clamped to `D - 1`), and a NaN disparity coordinate reads `D, D + 1`.
+    sampled: Vec<f32>,
+}
 
-/// Disparity plane `di` of a block of channels of one sample: `cost` holds the block's
-/// `[D, H, W]` volumes, `outs[k]` is the output plane `di` of the block's channel `k`.
-fn warp_disparity_plane(
-    cost: &[f32],
+/// The band `rows` of every channel and disparity plane: `volumes` holds one sample's
+/// `[C, D, H, W]`, `out_band(c, d)` is where the band of output plane `(c, d)` goes.
+fn warp_band<'a>(
+    volumes: &[f32],
     [d, h, w]: [usize; 3],
-    di: usize,
+    rows: std::ops::Range<usize>,
     flow: &StereoFlow<'_>,
-    outs: &mut [Option<&mut [f32]>],
+    scratch: &mut BandScratch,
+    out_band: impl Fn(usize, usize) -> &'a mut [f32],
 ) {
     let plane = h * w;
+    let band = rows.len() * w; // values per plane of the band
+    let first = rows.start * w; // offset of the band in a plane
+    let BandScratch {
+        taps,
+        lo,
+        frac,
+        sampled,
+    } = scratch;
+    taps.reset(h, w);
+    for i in first..first + band {
+        let (row, col) = (i / w, i % w);
+        taps.push(Taps::new(
+            h,
+            w,
+            col as f32 + flow.dx_left[i],
+            row as f32 + flow.dy_left[i],
+        ));
+    }
+    lo.resize(d * band, 0);
+    frac.resize(d * band, 0.0);
     let d_max = (d - 1) as f32;
-    let mut taps = [Taps::default(); COLS];
-    let mut lo = [0usize; COLS];
-    let mut hi = [0usize; COLS];
-    let mut frac = [0f32; COLS];
-    for row in 0..h {
-        let row_start = row * w;
-        for col0 in (0..w).step_by(COLS) {
-            let cols = COLS.min(w - col0);
-            for k in 0..cols {
-                let col = col0 + k;
-                let i = row_start + col;
-                let dx_l = flow.dx_left[i];
-                taps[k] = Taps::new(h, w, col as f32 + dx_l, row as f32 + flow.dy_left[i]);
-                // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped.
-                let right_col = col.saturating_sub(di).min(w - 1);
-                let pd = (di as f32 + dx_l - flow.dx_right[row_start + right_col]).clamp(0.0, d_max);
-                if pd.is_nan() {
-                    lo[k] = NO_PLANE;
-                    continue;
-                }
-                let d0 = pd as usize; // pd >= 0: truncation is floor
-                lo[k] = d0 * plane;
-                hi[k] = (d0 + 1).min(d - 1) * plane; // differs from d0 + 1 only where frac == 0
-                frac[k] = pd - d0 as f32;
-            }
-            for (vol, o) in cost.chunks_exact(d * plane).zip(outs.iter_mut()) {
-                let Some(o) = o.as_deref_mut() else { continue };
-                let dst = &mut o[row_start + col0..][..cols];
-                for k in 0..cols {
-                    dst[k] = if lo[k] == NO_PLANE {
-                        0.0
-                    } else {
-                        let a = taps[k].gather(&vol[lo[k]..lo[k] + plane]);
-                        let b = taps[k].gather(&vol[hi[k]..hi[k] + plane]);
-                        a * (1.0 - frac[k]) + b * frac[k]
-                    };
-                }
-            }
+    for di in 0..d {
+        for k in 0..band {
+            let (i, col) = (first + k, k % w);
+            // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped.
+            let right = i - col + col.saturating_sub(di);
+            let pd = (di as f32 + flow.dx_left[i] - flow.dx_right[right]).clamp(0.0, d_max);
+            let j = di * band + k;
+            let d0 = if pd.is_nan() { d } else { pd as usize }; // pd >= 0: truncation is floor
+            (lo[j], frac[j]) = (
+                band_index(d0, band, k),
+                if pd.is_nan() { 0.0 } else { pd - d0 as f32 },
+            );
         }
     }
+    sampled.resize((d + 2) * band, 0.0);
+    sampled[d * band..].fill(0.0);
+    for (ci, volume) in volumes.chunks_exact(d * plane).enumerate() {
+        // Eq. 3 in space: every disparity plane sampled at the band's taps, plane by plane so
+        // that the reads stay on a few pages at a time (a volume is far larger than the TLB).
+        for (dst, p) in sampled
+            .chunks_exact_mut(band)
+            .zip(volume.chunks_exact(plane))
+        {
+            taps.sample(p, dst);
+        }
+        // Eq. 3 along disparity.
+        for di in 0..d {
+            let j = di * band;
+            lerp_gathered(
+                sampled,
+                &lo[j..j + band],
+                band,
+                &frac[j..j + band],
+                out_band(ci, di),
+            );
+        }
+    }
+}
+
+/// Index of value `k` of disparity plane `di` in a band buffer of `band` values per plane.
+fn band_index(di: usize, band: usize, k: usize) -> u32 {
+    (di * band + k) as u32 // < (D + 2) * B * W <= MAX_PLANE, checked on entry
 }
 
 #[cfg(test)]
@@ -138,9 +194,12 @@ mod tests {
                 for di in 0..d {
                     for y in 0..h {
                         for x in 0..w {
-                            let f = |k: usize, yy: usize, xx: usize| sf[((ni * 4 + k) * h + yy) * w + xx];
+                            let f = |k: usize, yy: usize, xx: usize| {
+                                sf[((ni * 4 + k) * h + yy) * w + xx]
+                            };
                             let xr = (x as isize - di as isize).clamp(0, w as isize - 1) as usize;
-                            let pd = (di as f32 + f(0, y, x) - f(1, y, xr)).clamp(0.0, (d - 1) as f32);
+                            let pd =
+                                (di as f32 + f(0, y, x) - f(1, y, xr)).clamp(0.0, (d - 1) as f32);
                             let px = x as f32 + f(0, y, x);
                             let py = y as f32 + f(2, y, x);
                             let (d0, x0, y0) = (pd.floor(), px.floor(), py.floor());
@@ -150,7 +209,10 @@ mod tests {
                                 let di2 = (d0 as usize + dd).min(d - 1);
                                 for (yy, wy) in [(0, 1.0 - ty), (1, ty)] {
                                     for (xx, wx) in [(0, 1.0 - tx), (1, tx)] {
-                                        v += wd * wy * wx * at(ni, ci, di2, y0 as isize + yy, x0 as isize + xx);
+                                        v += wd
+                                            * wy
+                                            * wx
+                                            * at(ni, ci, di2, y0 as isize + yy, x0 as isize + xx);
                                     }
                                 }
                             }
@@ -164,7 +226,9 @@ mod tests {
     }
 
     fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
@@ -172,7 +236,9 @@ mod tests {
     fn matches_per_element_reference() {
         let shape = [2, 3, 5, 4, 70]; // W > COLS exercises the column runs
         let mut seed = 7;
-        let cost: Vec<f32> = (0..shape.iter().product()).map(|_| lcg(&mut seed)).collect();
+        let cost: Vec<f32> = (0..shape.iter().product())
+            .map(|_| lcg(&mut seed))
+            .collect();
         let sf: Vec<f32> = (0..2 * 4 * 4 * 70).map(|_| 3.0 * lcg(&mut seed)).collect();
         let mut out = vec![0.0; cost.len()];
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
@@ -200,11 +266,17 @@ mod tests {
         sf[4..8].fill(-1.0);
         let mut out = vec![0.0; 12];
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
-        assert_eq!(out, vec![4., 5., 6., 7., 8., 9., 10., 11., 8., 9., 10., 11.]);
+        assert_eq!(
+            out,
+            vec![4., 5., 6., 7., 8., 9., 10., 11., 8., 9., 10., 11.]
+        );
         // A huge disparity flow reads the border plane.
         sf[4..8].fill(-1e30);
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
-        assert_eq!(out, vec![8., 9., 10., 11., 8., 9., 10., 11., 8., 9., 10., 11.]);
+        assert_eq!(
+            out,
+            vec![8., 9., 10., 11., 8., 9., 10., 11., 8., 9., 10., 11.]
+        );
     }
 
     #[test]

@@ -36,6 +36,7 @@ mod cost_volume_warp;
 mod entropy;
 mod entropy_fusion;
 mod error;
+mod gather;
 pub mod shapes;
 mod spatial_warp;
 
@@ -50,126 +51,60 @@ pub(crate) fn element_count(shape: &[usize]) -> Result<usize, KernelError> {
     shape
         .iter()
         .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-        .ok_or_else(|| KernelError::ShapeOverflow { shape: shape.to_vec() })
+        .ok_or_else(|| KernelError::ShapeOverflow {
+            shape: shape.to_vec(),
+        })
 }
 
 /// Checks that `buffer` holds exactly `expected` elements.
-pub(crate) fn check_len(name: &'static str, expected: usize, got: usize) -> Result<(), KernelError> {
+pub(crate) fn check_len(
+    name: &'static str,
+    expected: usize,
+    got: usize,
+) -> Result<(), KernelError> {
     if expected == got {
         Ok(())
     } else {
-        Err(KernelError::BufferLength { name, expected, got })
+        Err(KernelError::BufferLength {
+            name,
+            expected,
+            got,
+        })
     }
 }
 
-/// Bilinear taps of one sample point in an `h x w` plane: four in-plane indices and their
-/// weights. Integer coordinates are pixel centres; a neighbour outside the plane gets weight 0
-/// (and index 0, any valid index), so [`Taps::gather`] needs no branch. Computed once per pixel
-/// and reused for every channel (and disparity plane) that samples there.
-#[derive(Clone, Copy, Default)]
-pub(crate) struct Taps {
-    idx: [usize; 4],
-    wt: [f32; 4],
+/// An output buffer that parallel tasks write at disjoint indices.
+///
+/// The warps compute a pixel's taps once and write that pixel in every channel (and disparity
+/// plane), so one task's outputs are strided across the buffer and cannot be a `chunks_mut`
+/// piece. Each kernel splits the index space so that no index belongs to two tasks.
+#[derive(Clone, Copy)]
+pub(crate) struct DisjointOut {
+    ptr: *mut f32,
+    len: usize,
 }
 
-impl Taps {
-    /// Taps of the point `(sx, sy)`. A NaN or infinite coordinate fails the range test and gives
-    /// all-zero weights, so the integer conversions only ever see values in `(-1, w)` / `(-1, h)`.
+// SAFETY: tasks write disjoint indices (each kernel's contract with `slice`), and the
+// buffer outlives the parallel loop, which borrows it mutably through `new`.
+unsafe impl Send for DisjointOut {}
+unsafe impl Sync for DisjointOut {}
+
+impl DisjointOut {
+    pub(crate) fn new(out: &mut [f32]) -> DisjointOut {
+        DisjointOut {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+        }
+    }
+
+    /// The `len` values from `start`.
+    ///
+    /// # Safety
+    /// No other task reads or writes them while the slice lives.
     #[inline(always)]
-    pub(crate) fn new(h: usize, w: usize, sx: f32, sy: f32) -> Taps {
-        let mut t = Taps::default();
-        if !(sx > -1.0 && sx < w as f32 && sy > -1.0 && sy < h as f32) {
-            return t;
-        }
-        let (x0, y0) = (floor(sx), floor(sy));
-        let tx = sx - x0 as f32;
-        let ty = sy - y0 as f32;
-        let corners = [
-            (y0, x0, (1.0 - ty) * (1.0 - tx)),
-            (y0, x0 + 1, (1.0 - ty) * tx),
-            (y0 + 1, x0, ty * (1.0 - tx)),
-            (y0 + 1, x0 + 1, ty * tx),
-        ];
-        for (k, (y, x, wt)) in corners.into_iter().enumerate() {
-            if x >= 0 && (x as usize) < w && y >= 0 && (y as usize) < h {
-                t.idx[k] = y as usize * w + x as usize;
-                t.wt[k] = wt;
-            }
-        }
-        t
-    }
-
-    /// The bilinear sample of `plane` (`h * w` values) at these taps.
-    #[inline(always)]
-    pub(crate) fn gather(&self, plane: &[f32]) -> f32 {
-        plane[self.idx[0]] * self.wt[0]
-            + plane[self.idx[1]] * self.wt[1]
-            + plane[self.idx[2]] * self.wt[2]
-            + plane[self.idx[3]] * self.wt[3]
-    }
-}
-
-/// `floor` of a finite `v` in `(-1, isize::MAX)`, without a libm call (baseline x86-64 has no
-/// rounding instruction): truncate, then step down for negative fractions.
-#[inline(always)]
-fn floor(v: f32) -> isize {
-    let t = v as isize;
-    if (t as f32) > v { t - 1 } else { t }
-}
-
-/// Per-task output slots: `out` split into `planes` planes of `plane` values, each plane into
-/// `bands` row bands of `band` values, regrouped so that slot chunk `g` (of `per_group` slots)
-/// holds the pieces one task writes. `group(p, b)` gives the `(group, index in group)` of band
-/// `b` of plane `p`. One allocation of slice handles per call, none per element.
-pub(crate) fn output_slots<'a>(
-    out: &'a mut [f32],
-    plane: usize,
-    band: usize,
-    groups: usize,
-    per_group: usize,
-    group: impl Fn(usize, usize) -> (usize, usize),
-) -> Vec<Option<&'a mut [f32]>> {
-    let mut slots: Vec<Option<&'a mut [f32]>> = Vec::new();
-    slots.resize_with(groups * per_group, || None);
-    for (p, plane_out) in out.chunks_mut(plane).enumerate() {
-        for (b, piece) in plane_out.chunks_mut(band).enumerate() {
-            let (g, i) = group(p, b);
-            slots[g * per_group + i] = Some(piece);
-        }
-    }
-    slots
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn sample(p: &[f32], h: usize, w: usize, sx: f32, sy: f32) -> f32 {
-        Taps::new(h, w, sx, sy).gather(p)
-    }
-
-    #[test]
-    fn bilinear_hand_computed() {
-        // plane [[1, 2], [3, 4]]
-        let p = [1.0, 2.0, 3.0, 4.0];
-        assert_eq!(sample(&p, 2, 2, 0.0, 0.0), 1.0);
-        assert_eq!(sample(&p, 2, 2, 1.0, 1.0), 4.0);
-        assert!((sample(&p, 2, 2, 0.5, 0.5) - 2.5).abs() < 1e-7);
-        // Half a pixel left of the image: half of column 0, half zeros.
-        assert!((sample(&p, 2, 2, -0.5, 0.0) - 0.5).abs() < 1e-7);
-        // Half a pixel below the last row.
-        assert!((sample(&p, 2, 2, 1.0, 1.5) - 2.0).abs() < 1e-7);
-        assert_eq!(sample(&p, 2, 2, -1.0, 0.0), 0.0);
-        assert_eq!(sample(&p, 2, 2, 2.0, 0.0), 0.0);
-        assert_eq!(sample(&p, 2, 2, f32::NAN, 0.0), 0.0);
-        assert_eq!(sample(&p, 2, 2, 0.0, f32::INFINITY), 0.0);
-        assert_eq!(sample(&p, 2, 2, -1e30, 1e30), 0.0);
-    }
-
-    #[test]
-    fn floor_matches_std() {
-        for v in [-0.999f32, -0.5, -1e-9, 0.0, 1e-9, 0.5, 1.0, 1.5, 86.999, 1e6 + 0.5] {
-            assert_eq!(floor(v), v.floor() as isize, "{v}");
-        }
+    pub(crate) unsafe fn slice<'a>(self, start: usize, len: usize) -> &'a mut [f32] {
+        assert!(start <= self.len && len <= self.len - start);
+        // SAFETY: in bounds (checked), and exclusive by the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(start), len) }
     }
 }

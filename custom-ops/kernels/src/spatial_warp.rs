@@ -1,11 +1,10 @@
 use rayon::prelude::*;
 
-use crate::{KernelError, Taps, check_len, element_count, output_slots};
+use crate::gather::{TapRun, Taps, MAX_PLANE};
+use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Rows per task.
-const BAND_ROWS: usize = 4;
-/// Columns whose taps are computed together (a stack buffer).
-const COLS: usize = 64;
+const BAND_ROWS: usize = 8;
 
 /// Spatial warping function `W_s` (paper Eq. 1): backward warp of a feature map by a flow.
 ///
@@ -30,40 +29,44 @@ pub fn spatial_warp(
     let [n, c, h, w] = x_shape;
     let total = element_count(&x_shape)?;
     check_len("SpatialWarp x", total, x.len())?;
-    check_len("SpatialWarp flow", element_count(&[n, 2, h, w])?, flow.len())?;
+    check_len(
+        "SpatialWarp flow",
+        element_count(&[n, 2, h, w])?,
+        flow.len(),
+    )?;
     check_len("SpatialWarp output", total, out.len())?;
     if total == 0 {
         return Ok(());
     }
     let plane = h * w; // no overflow: every dimension is non-zero and the product fits
+    if plane > MAX_PLANE {
+        return Err(KernelError::ShapeOverflow {
+            shape: x_shape.to_vec(),
+        });
+    }
     // One task per band of rows of one sample: the taps of each pixel are computed once and
-    // applied to all C channels.
+    // applied to all C channels, plane by plane.
     let bands = h.div_ceil(BAND_ROWS);
-    let mut slots = output_slots(out, plane, BAND_ROWS * w, n * bands, c, |p, b| ((p / c) * bands + b, p % c));
-    slots.par_chunks_mut(c).enumerate().for_each(|(task, outs)| {
-        let (ni, band) = (task / bands, task % bands);
-        let x_n = &x[ni * c * plane..(ni + 1) * c * plane];
-        let (fx, fy) = flow[ni * 2 * plane..(ni + 1) * 2 * plane].split_at(plane);
-        let mut taps = [Taps::default(); COLS];
-        let row0 = band * BAND_ROWS;
-        for r in 0..BAND_ROWS.min(h - row0) {
-            let row = row0 + r;
-            for col0 in (0..w).step_by(COLS) {
-                let cols = COLS.min(w - col0);
-                for (k, t) in taps[..cols].iter_mut().enumerate() {
-                    let i = row * w + col0 + k;
-                    *t = Taps::new(h, w, (col0 + k) as f32 + fx[i], row as f32 + fy[i]);
-                }
-                for (ci, o) in outs.iter_mut().enumerate() {
-                    let Some(o) = o.as_deref_mut() else { continue };
-                    let x_plane = &x_n[ci * plane..(ci + 1) * plane];
-                    for (dst, t) in o[r * w + col0..][..cols].iter_mut().zip(&taps[..cols]) {
-                        *dst = t.gather(x_plane);
-                    }
-                }
+    let out = DisjointOut::new(out);
+    (0..n * bands)
+        .into_par_iter()
+        .for_each_init(TapRun::default, |taps, task| {
+            let (ni, band) = (task / bands, task % bands);
+            let x_n = &x[ni * c * plane..][..c * plane];
+            let (fx, fy) = flow[ni * 2 * plane..][..2 * plane].split_at(plane);
+            let first = band * BAND_ROWS * w;
+            let len = (BAND_ROWS * w).min(plane - first);
+            taps.reset(h, w);
+            for i in first..first + len {
+                let (row, col) = (i / w, i % w);
+                taps.push(Taps::new(h, w, col as f32 + fx[i], row as f32 + fy[i]));
             }
-        }
-    });
+            for (ci, x_plane) in x_n.chunks_exact(plane).enumerate() {
+                // SAFETY: this band of sample `ni` is this task's and no other's.
+                let dst = unsafe { out.slice((ni * c + ci) * plane + first, len) };
+                taps.sample(x_plane, dst);
+            }
+        });
     Ok(())
 }
 

@@ -6,6 +6,7 @@
 //! python -m tes_export.op_vectors --out target/op-bench --bench     # the graphs (once)
 //! ORT_DYLIB_PATH=... cargo bench -p tes-ops-ort --bench ops          # TES_BENCH_GRAPHS=DIR overrides
 //! ```
+//! `TES_BENCH_OPS=spatial_warp,entropy` runs only those operators.
 //! Prints one markdown table (the one in docs/custom-ops.md). Times are medians.
 
 use std::path::PathBuf;
@@ -117,8 +118,12 @@ fn main() {
     println!("| config | op | shape | MB moved | kernel ms | kernel GB/s | % of copy | ORT tes-node ms | ORT standard ms | standard / kernel |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let mut rng = Lcg(1);
+    let only = std::env::var("TES_BENCH_OPS").ok();
     for config in CONFIGS {
         for op in OPS {
+            if only.as_ref().is_some_and(|o| !o.split(',').any(|x| x == op)) {
+                continue;
+            }
             let mut standard = Session::builder(&env)
                 .unwrap()
                 .with_intra_threads(threads)
