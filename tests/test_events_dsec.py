@@ -1,33 +1,29 @@
 """DSEC sequence folders written with h5py + hdf5plugin Blosc-ZSTD (filter 32001, as DSEC ships
-them), read by the Rust reader (tes-events `dump_windows` example) and by
+them; tests/event_files.py), read by the Rust reader (tes-events `dump_windows` example) and by
 export/tes_export/data/dsec.py; both checked against the expected windows computed here from
 the raw arrays, and against each other. Bad input: defined errors and counted drops."""
 
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import h5py
-import hdf5plugin
 import numpy as np
 import pytest
-from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "export"))
 from tes_export.data import dsec, voxel  # noqa: E402
 
+from conftest import cargo_example  # noqa: E402
+from event_files import write_dsec_folder, write_events_h5, write_rectify_map  # noqa: E402
+
 H, W = 480, 640
 SH, SW = 24, 32  # small frame for the tests that are not about DSEC's size
 T_OFFSET = 5_000_000_000
-BLOSC_ZSTD = hdf5plugin.Blosc(cname="zstd", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE)
-
-
-from conftest import cargo_example  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -46,20 +42,6 @@ def make_camera(rng, n, duration_us, t_dtype, outside=0, H=H, W=W):
     return dict(x=x, y=y, t=t.astype(t_dtype), p=p)
 
 
-def ms_to_idx(t, duration_us):
-    return np.searchsorted(t.astype(np.int64), np.arange(0, duration_us // 1000 + 2) * 1000, "left").astype(np.uint64)
-
-
-def write_events_h5(path, ev, duration_us, drop=()):
-    with h5py.File(path, "w") as f:
-        g = f.create_group("events")
-        for k in "xytp":
-            g.create_dataset(k, data=ev[k], chunks=True, **BLOSC_ZSTD)
-        if "ms_to_idx" not in drop:
-            f.create_dataset("ms_to_idx", data=ms_to_idx(ev["t"], duration_us), **BLOSC_ZSTD)
-        f.create_dataset("t_offset", data=np.int64(T_OFFSET))
-
-
 def rect_map(shift, H=H, W=W):
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     return np.stack([xs + 0.3 * np.sin(ys / 50.0) + shift, ys * 0.998 + 0.4], -1).astype(np.float32)
@@ -72,28 +54,19 @@ def write_sequence(root: Path, seed=0, outside=0, n=(20000, 17000), gt_times=(10
     cams = {"left": make_camera(rng, n[0], dur, np.uint32, outside, H, W),  # DSEC stores t as uint32
             "right": make_camera(rng, n[1], dur, np.int64, 0, H, W)}
     maps = {"left": rect_map(-0.25, H, W), "right": rect_map(0.6, H, W)}
-    for side in ("left", "right"):
-        d = root / "events" / side
-        d.mkdir(parents=True)
-        write_events_h5(d / "events.h5", cams[side], dur)
-        with h5py.File(d / "rectify_map.h5", "w") as f:
-            f.create_dataset("rectify_map", data=maps[side])
-    disp_dir = root / "disparity" / "event"
-    disp_dir.mkdir(parents=True)
     gts = []
-    for i, _ in enumerate(gt_times):
+    for _ in gt_times:
         v = rng.integers(0, 40 * 256, (H, W)).astype(np.uint16)
         v[rng.random((H, W)) < 0.3] = 0
-        Image.fromarray(v).save(disp_dir / f"{2 * i:06d}.png")  # DSEC numbers by frame, step 2
         gts.append(v)
-    (root / "disparity" / "timestamps.txt").write_text("".join(f"{T_OFFSET + t}\n" for t in gt_times))
+    write_dsec_folder(root, cams, maps, dur, T_OFFSET, gt=[(T_OFFSET + t, v) for t, v in zip(gt_times, gts)])
     return cams, maps, gts
 
 
 def expected(cam, m, t0, t1):
     t = cam["t"].astype(np.int64) + T_OFFSET
     x, y = cam["x"].astype(np.int64), cam["y"].astype(np.int64)
-    k = (t >= t0) & (t < t1) & (x < W) & (y < H)
+    k = (t >= t0) & (t < t1) & (x < m.shape[1]) & (y < m.shape[0])
     xy = m[y[k], x[k]]
     return xy[:, 0], xy[:, 1], t[k], np.where(cam["p"][k] == 1, 1, -1)
 
@@ -164,6 +137,37 @@ def test_test_csv_windows_carry_file_index(tmp_path, exe):
     assert [py[i]["file_index"] for i in range(len(py))] == [8, 10]
 
 
+def test_python_reader_takes_the_frame_size_from_the_rectify_map(tmp_path):
+    # A 24 x 32 sequence read without a size: the frame is the rectify map's, not 480 x 640.
+    seq = tmp_path / "seq"
+    cams, maps, gts = write_sequence(seq, n=(3000, 2500), outside=4, H=SH, W=SW)
+    py = dsec.DsecSequence(seq)
+    assert (py.height, py.width) == (SH, SW) == dsec.rectify_map_size(seq / "events/left/rectify_map.h5")
+    for i in range(len(py)):
+        w = py[i]
+        for side in ("left", "right"):
+            ex, ey, et, ep = expected(cams[side], maps[side], w["t0"], w["t1"])
+            np.testing.assert_array_equal(w[side]["x"], ex)
+            np.testing.assert_array_equal(w[side]["y"], ey)
+            np.testing.assert_array_equal(w[side]["t"], et)
+            np.testing.assert_array_equal(w[side]["p"], ep)
+        assert w["gt"].shape == (SH, SW)
+        left, right = py.voxel(i, bins=3)
+        assert left.shape == right.shape == (3, SH, SW)
+    assert sum(py[i]["left"]["dropped"] for i in range(len(py))) > 0  # x = W + 5 is outside 24 x 32
+    # an explicit size must match the map; both maps must agree
+    with pytest.raises(ValueError, match=r"rectify_map has shape \(24, 32, 2\), expected \(480, 640, 2\)"):
+        dsec.DsecSequence(seq, height=480, width=640)
+    write_rectify_map(seq / "events/right/rectify_map.h5", rect_map(0.0, SH + 1, SW))
+    with pytest.raises(ValueError, match="the left rectify map is 24x32, the right one 25x32"):
+        dsec.DsecSequence(seq)
+    write_rectify_map(seq / "events/right/rectify_map.h5", np.zeros((SH, SW), np.float32))
+    with pytest.raises(ValueError, match=r"expected \(H, W, 2\)"):
+        dsec.DsecSequence(seq)
+    # without rectification the size is the caller's (default DSEC's)
+    assert (dsec.DsecSequence(seq, rectify=False).height, dsec.DsecSequence(seq, rectify=False).width) == (480, 640)
+
+
 def test_dense_schedule_and_empty_windows(tmp_path, exe):
     # A ground-truth time far past the events: its window is empty (zeros), counted, not an error.
     seq = tmp_path / "seq"
@@ -188,14 +192,14 @@ def corrupt(tmp_path, how):
     ev = cams["right"]
     if how == "missing_key":
         p.unlink()
-        write_events_h5(p, ev, 320_000, drop=("ms_to_idx",))
+        write_events_h5(p, ev, 320_000, T_OFFSET, drop=("ms_to_idx",))
     elif how == "backwards":
         ev = dict(ev)
         t = ev["t"].copy()
         t[1500], t[1501] = t[1501] + 10, t[1500]  # swap out of order inside one window
         ev["t"] = t
         p.unlink()
-        write_events_h5(p, ev, 320_000)
+        write_events_h5(p, ev, 320_000, T_OFFSET)
     elif how == "truncated":
         data = p.read_bytes()
         p.write_bytes(data[: len(data) // 2])
@@ -203,7 +207,7 @@ def corrupt(tmp_path, how):
         ev = dict(ev)
         ev["x"] = ev["x"][:-5]
         p.unlink()
-        write_events_h5(p, ev, 320_000)
+        write_events_h5(p, ev, 320_000, T_OFFSET)
     elif how == "png_count":
         (seq / "disparity/event/000002.png").unlink()
     elif how == "no_rectify_map":

@@ -1,19 +1,15 @@
-"""MVSEC hdf5, AEDAT4 and npy/npz stereo streams, written here in their real formats, read by
+"""MVSEC hdf5, AEDAT4 and npy/npz stereo streams, written in their real formats (the writers of
+tests/event_files.py; AEDAT4 hand-written per the format with the `flatbuffers` package), read by
 the Rust readers (tes-events `dump_windows` example) and checked against expectations computed
-from the raw arrays (and export/tes_export/data/mvsec.py). AEDAT4 is hand-written per the
-format (magic, size-prefixed IOHeader flatbuffer with the DV XML description, then packets of
-size-prefixed `EVTS` EventPacket flatbuffers) with the `flatbuffers` Python package."""
+from the raw arrays (and export/tes_export/data/mvsec.py)."""
 
 from __future__ import annotations
 
 import json
-import struct
 import subprocess
 import sys
 from pathlib import Path
 
-import flatbuffers
-import h5py
 import numpy as np
 import pytest
 
@@ -21,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "export"))
 from tes_export.data import mvsec  # noqa: E402
 
-
 from conftest import cargo_example  # noqa: E402
+from event_files import aedat4_bytes, aedat_events, write_mvsec as write_mvsec_file  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -64,12 +60,7 @@ def write_mvsec(path, left, right, nframes=4, backwards=False, drop_ts=False):
     if backwards:
         left = left.copy()
         left[[100, 101], 2] = left[[101, 100], 2]
-    with h5py.File(path, "w") as f:
-        f.create_dataset("davis/left/events", data=left)
-        f.create_dataset("davis/right/events", data=right)
-        f.create_dataset("davis/left/depth_image_rect", data=depth)
-        if not drop_ts:
-            f.create_dataset("davis/left/depth_image_rect_ts", data=ts)
+    write_mvsec_file(path, left, right, depth, ts, drop=("davis/left/depth_image_rect_ts",) if drop_ts else ())
     return depth, ts
 
 
@@ -117,52 +108,6 @@ def test_mvsec_bad_input(tmp_path, exe, how, message):
 
 
 # ---------------------------------------------------------------- AEDAT4
-
-DV_XML = ('<dv version="2.0"><node name="outInfo" path="/mainloop/Recorder/outInfo/">'
-          '<node name="0" path="/mainloop/Recorder/outInfo/0/">'
-          '<attr key="compression" type="string">NONE</attr>'
-          '<attr key="typeIdentifier" type="string">EVTS</attr>'
-          '<node name="info" path="/mainloop/Recorder/outInfo/0/info/">'
-          '<attr key="sizeX" type="int">{w}</attr><attr key="sizeY" type="int">{h}</attr>'
-          '<attr key="source" type="string">DVXplorer</attr></node></node></node></dv>')
-
-
-def aedat4_bytes(events, w, h, per_packet=500):
-    """AEDAT4 file bytes: events is a list of (t, x, y, on)."""
-    b = flatbuffers.Builder(1024)
-    desc = b.CreateString(DV_XML.format(w=w, h=h))
-    b.StartObject(3)
-    b.PrependInt32Slot(0, 0, 0)  # compression: NONE
-    b.PrependInt64Slot(1, -1, -1)  # file_data_position: none (read to the end)
-    b.PrependUOffsetTRelativeSlot(2, desc, 0)
-    b.FinishSizePrefixed(b.EndObject())
-    out = bytearray(b"#!AER-DAT4.0\r\n") + b.Output()
-    for s in range(0, len(events), per_packet):
-        chunk = events[s:s + per_packet]
-        pb = flatbuffers.Builder(16 * len(chunk) + 64)
-        pb.StartVector(16, len(chunk), 8)
-        for t, x, y, on in reversed(chunk):  # struct Event { t: i64, x: i16, y: i16, on: bool }
-            pb.Prep(8, 16)
-            pb.Pad(3)
-            pb.PrependBool(bool(on))
-            pb.PrependInt16(int(y))
-            pb.PrependInt16(int(x))
-            pb.PrependInt64(int(t))
-        vec = pb.EndVector()
-        pb.StartObject(1)
-        pb.PrependUOffsetTRelativeSlot(0, vec, 0)
-        pb.FinishSizePrefixed(pb.EndObject(), file_identifier=b"EVTS")
-        body = pb.Output()
-        out += struct.pack("<II", 0, len(body)) + body
-    return bytes(out)
-
-
-def aedat_events(rng, n, t0, dur, w, h):
-    t = np.sort(rng.integers(t0, t0 + dur, n))
-    x, y = rng.integers(0, w, n), rng.integers(0, h, n)
-    on = rng.random(n) < 0.5
-    return list(zip(t.tolist(), x.tolist(), y.tolist(), on.tolist()))
-
 
 def test_aedat4_pair(tmp_path, exe):
     rng = np.random.default_rng(3)

@@ -99,7 +99,7 @@ class DsecFrames:
         if not self.seq.gt_pngs:
             raise DatasetError(f"{self.root}: no disparity/event/*.png ground truth (test sequence?)")
         self.bins = bins
-        self.height, self.width = dsec_data.HEIGHT, dsec_data.WIDTH
+        self.height, self.width = self.seq.height, self.seq.width  # the rectify map's frame
 
     def __len__(self) -> int:
         return len(self.seq)

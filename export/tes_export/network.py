@@ -211,13 +211,22 @@ class FusionWeights(nn.Module):
 
 
 def regress_disparity(logits: torch.Tensor, max_disp: int) -> torch.Tensor:
-    """Trilinear upsampling of [N,1,D/4,H/4,W/4] logits to [N,1,D,H,W], softmax, soft-argmin."""
+    """Trilinear upsampling of [N,1,D/4,H/4,W/4] logits to [N,1,D,H,W], softmax, soft-argmin.
+
+    In the exported graph the soft-argmin ``sum_d d softmax_d(l)`` is written as
+    ``sum_d d e_d / sum_d e_d`` with ``e = exp(l - max_d l)``: the same function, but ONNX Runtime
+    runs a Softmax over a non-last axis as transpose, softmax, transpose (46 % of an MVSEC frame);
+    this form exports to ReduceMax, Exp and ReduceSum. Eager torch keeps ``softmax``, its faster form.
+    """
     _, _, _, h, w = logits.shape
     up = F.interpolate(logits, size=(max_disp, 4 * h, 4 * w), mode="trilinear", align_corners=False)
     # up[:, 0], not squeeze(1): torch exports squeeze as an If on the shape, which tract refuses.
-    prob = torch.softmax(up[:, 0], dim=1)
-    disp = torch.arange(max_disp, dtype=prob.dtype, device=prob.device).view(1, max_disp, 1, 1)
-    return (prob * disp).sum(dim=1)
+    up = up[:, 0]
+    disp = torch.arange(max_disp, dtype=up.dtype, device=up.device).view(1, max_disp, 1, 1)
+    if torch.onnx.is_in_onnx_export():
+        e = torch.exp(up - up.amax(dim=1, keepdim=True))
+        return (e * disp).sum(dim=1) / e.sum(dim=1)
+    return (torch.softmax(up, dim=1) * disp).sum(dim=1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,7 +45,17 @@ impl Stream {
                     self.eof = true;
                     break;
                 }
-                Some(Err(e)) => return Err(format_err(&self.path, format!("AEDAT4: {e}"))),
+                Some(Err(e)) => {
+                    // The crate's Io variant prints only "IO error": add the cause and where.
+                    let cause = match &e {
+                        aedat::base::ParseError::Io(io) => format!("{e}: {io}"),
+                        _ => e.to_string(),
+                    };
+                    return Err(format_err(
+                        &self.path,
+                        format!("AEDAT4: {cause} (reading the packet after event {}; truncated or corrupt file)", self.read),
+                    ));
+                }
                 Some(Ok(p)) => p,
             };
             if packet.stream_id != self.stream_id {

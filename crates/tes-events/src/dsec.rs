@@ -85,6 +85,28 @@ pub fn read_timestamps(path: &Path) -> Result<Vec<i64>> {
         .collect()
 }
 
+/// The frame size of a `rectify_map.h5` (`rectify_map` `[H, W, 2]`), without reading the map.
+pub fn rectify_map_size(path: &Path) -> Result<SensorSize> {
+    if !path.is_file() {
+        return Err(EventsError::Missing { path: path.into(), what: "file (rectify_map.h5)".into() });
+    }
+    let f = hdf5::File::open(path).map_err(h5_err(path))?;
+    let ds = dataset(&f, path, "rectify_map")?;
+    match ds.shape().as_slice() {
+        [h, w, 2] if *h > 0 && *w > 0 => Ok(SensorSize { height: *h, width: *w }),
+        s => Err(format_err(path, format!("rectify_map has shape {s:?}, expected [H, W, 2]"))),
+    }
+}
+
+/// The sensor size of a sequence folder: its left `rectify_map.h5` (DSEC: 480 x 640).
+pub fn sequence_sensor_size(root: &Path) -> Result<SensorSize> {
+    let map = root.join("events").join("left").join("rectify_map.h5");
+    if !map.is_file() {
+        return Err(EventsError::Missing { path: root.into(), what: "events/left/rectify_map.h5".into() });
+    }
+    rectify_map_size(&map)
+}
+
 /// One camera's `events.h5` (and rectify map), read lazily window by window.
 pub struct DsecCamera {
     camera: Camera,
@@ -483,5 +505,20 @@ mod tests {
             DsecCamera::open(Camera::Left, &d.join("garbage.h5"), None, size),
             Err(EventsError::Hdf5 { .. })
         ));
+    }
+
+    #[test]
+    fn sensor_size_comes_from_the_rectify_map() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("events").join("left");
+        std::fs::create_dir_all(&d).unwrap();
+        assert!(matches!(sequence_sensor_size(dir.path()), Err(EventsError::Missing { .. })));
+        write_map(&d.join("rectify_map.h5"), 5, 7, 0.0);
+        assert_eq!(sequence_sensor_size(dir.path()).unwrap(), SensorSize { height: 5, width: 7 });
+        let f = hdf5::File::create(d.join("rectify_map.h5")).unwrap();
+        f.new_dataset_builder().with_data(&ndarray::Array2::<f32>::zeros((5, 7))).create("rectify_map").unwrap();
+        drop(f);
+        let e = sequence_sensor_size(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("expected [H, W, 2]"), "{e}");
     }
 }

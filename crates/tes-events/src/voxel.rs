@@ -56,7 +56,12 @@ pub struct VoxelGridder {
     /// (2.4 MB at DSEC size) are hot at a time. voxel.py adds the same f32 weights in the same
     /// event order into float32 (`np.add.at`) and gets the same bits.
     acc: Vec<f32>,
+    /// Per chunk of `CHUNK` cells of `acc`: does it hold a non-zero cell (normalise_into).
+    nonzero_chunks: Vec<bool>,
 }
+
+/// Cells per chunk in the normalisation's zero test.
+const CHUNK: usize = 16;
 
 /// What a voxel grid computation left out.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -78,7 +83,7 @@ impl VoxelGridder {
             .checked_mul(height)
             .and_then(|v| v.checked_mul(width))
             .ok_or_else(|| EventsError::InvalidArgument("voxel grid too large".into()))?;
-        Ok(VoxelGridder { bins, height, width, acc: vec![0.0; n] })
+        Ok(VoxelGridder { bins, height, width, acc: vec![0.0; n], nonzero_chunks: Vec::with_capacity(n.div_ceil(CHUNK)) })
     }
 
     /// The normalised voxel grid of `events` in the window `[t0, t1)`.
@@ -124,28 +129,24 @@ impl VoxelGridder {
         let (wf, hf) = (w as f32, h as f32);
         let acc = &mut self.acc[..];
         let mut drops = VoxelDrops::default();
-        for i in 0..ev.t.len() {
-            let t = ev.t[i];
+        for (((&t, &x), &y), &p) in ev.t.iter().zip(&ev.x).zip(&ev.y).zip(&ev.p) {
             if t < t0 || t >= t1 {
                 drops.outside_window += 1;
                 continue;
             }
-            let (x, y) = (ev.x[i], ev.y[i]);
             // Also rejects NaN: no neighbour of the event would be inside the grid.
             if !(x > -1.0 && x < wf && y > -1.0 && y < hf) {
                 drops.outside_grid += 1;
                 continue;
             }
             let tn = ((t - t0) as f64 * scale) as f32;
-            let p = ev.p[i] as f32;
+            let p = p as f32;
             // tn is in [0, bins-1); min() guards f32 rounding up to bins-1 on very long windows.
             let b0 = (tn as usize).min(nb - 2);
             let ft = tn - b0 as f32;
-            let xf = x.floor();
-            let yf = y.floor();
-            let fx = x - xf;
-            let fy = y - yf;
-            let (x0, y0) = (xf as isize, yf as isize);
+            let (x0, y0) = (floor(x), floor(y));
+            let fx = x - x0 as f32;
+            let fy = y - y0 as f32;
             let wt = [p * (1.0 - ft), p * ft];
             let wy0 = 1.0 - fy;
             let wx0 = 1.0 - fx;
@@ -190,12 +191,20 @@ impl VoxelGridder {
     /// sequential) to get the same bits.
     fn normalise_into(&mut self, out: &mut [f32]) {
         let (mut n, mut s, mut ss) = (0u64, 0f64, 0f64);
-        for &v in &self.acc {
-            if v != 0.0 {
-                let v = v as f64;
-                n += 1;
-                s += v;
-                ss += v * v;
+        // Most cells are zero, in runs: all-zero chunks are marked and skipped in both passes,
+        // and the others' cells are added without a branch per cell. Adding a zero leaves a sum's
+        // bits unchanged (a sum is never -0 here), so this is voxel.py's sequential sum.
+        self.nonzero_chunks.clear();
+        for chunk in self.acc.chunks(CHUNK) {
+            let any = chunk.iter().fold(false, |any, &v| any | (v != 0.0));
+            self.nonzero_chunks.push(any);
+            if any {
+                for &v in chunk {
+                    n += (v != 0.0) as u64;
+                    let v = v as f64;
+                    s += v;
+                    ss += v * v;
+                }
             }
         }
         let (mean, inv_std) = if n == 0 {
@@ -207,11 +216,27 @@ impl VoxelGridder {
             (mean, if std > 0.0 { 1.0 / std } else { 1.0 })
         };
         // Clearing the accumulator in the same pass saves a separate fill of the whole grid.
-        for (o, a) in out.iter_mut().zip(self.acc.iter_mut()) {
-            let v = std::mem::take(a);
-            *o = if v != 0.0 { ((v as f64 - mean) * inv_std) as f32 } else { 0.0 };
+        let chunks = out.chunks_mut(CHUNK).zip(self.acc.chunks_mut(CHUNK)).zip(&self.nonzero_chunks);
+        for ((o, a), &any) in chunks {
+            if !any {
+                o.fill(0.0);
+                continue;
+            }
+            for (o, a) in o.iter_mut().zip(a.iter_mut()) {
+                let v = std::mem::take(a);
+                *o = if v != 0.0 { ((v as f64 - mean) * inv_std) as f32 } else { 0.0 };
+            }
         }
     }
+}
+
+/// `floor` of a finite `v > -1`, inline: baseline x86-64 has no rounding instruction, and the
+/// libm call cost a third of the time per event. Exact: `v` and its truncation are both exactly
+/// representable, and the fraction `v - floor(v)` is computed as before.
+#[inline(always)]
+fn floor(v: f32) -> isize {
+    let t = v as isize;
+    if (t as f32) > v { t - 1 } else { t }
 }
 
 /// One-shot convenience: the normalised voxel grid of `events` in `[t0, t1)`.

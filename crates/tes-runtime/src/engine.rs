@@ -52,6 +52,12 @@ fn build_session(config: &OrtConfig, bytes: &[u8], label: &str) -> Result<Sessio
     // Idle worker threads that spin steal the cores the Rust kernels and other streams run on.
     let b = b.with_intra_op_spinning(false).map_err(|e| ort_err(ctx())(e.into()))?;
     let b = b.with_inter_op_spinning(false).map_err(|e| ort_err(ctx())(e.into()))?;
+    // Memory (docs/runtime.md): the environment's one CPU arena (ort_env::register_shared_arena)
+    // instead of one per session, and no memory pattern, whose per-session planned block for all
+    // of a graph's intermediates stays reserved; tensors are then taken from and given back to
+    // the shared arena as they live and die. Peak RSS of an MVSEC stream: 328 -> 192 MiB, same speed.
+    let b = b.with_env_allocators().map_err(|e| ort_err(ctx())(e.into()))?;
+    let b = b.with_memory_pattern(false).map_err(|e| ort_err(ctx())(e.into()))?;
     let mut b = if config.custom_ops {
         let domain = tes_ops_ort::operator_domain().map_err(ort_err(ctx()))?;
         b.with_operators(domain).map_err(|e| ort_err(ctx())(e.into()))?

@@ -39,8 +39,36 @@ pub fn environment(explicit: Option<&Path>) -> Result<ort::environment::Environm
         .with_telemetry(false)
         .build()
         .map_err(|e| RuntimeError::OrtLibraryLoad { path: path.clone(), message: e.to_string() })?;
+    register_shared_arena(&env)
+        .map_err(|e| RuntimeError::OrtLibraryLoad { path: path.clone(), message: format!("shared CPU arena: {e}") })?;
     *guard = Some((env.clone(), path));
     Ok(env)
+}
+
+/// Registers one CPU arena allocator in the environment, which every session uses
+/// (`session.use_env_allocators`), growing by what is asked rather than by powers of two.
+///
+/// Why: a split package runs several sessions one after another, and by default each keeps an
+/// arena of its own, sized by doubling; for MVSEC that held ~125 MB more than a frame needs
+/// (docs/runtime.md, memory). Without any arena, large buffers go back to the system and are
+/// faulted in again every frame (~17 % slower).
+fn register_shared_arena(env: &ort::environment::Environment) -> std::result::Result<(), ort::Error> {
+    use ort::AsPointer;
+    use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
+    let api = ort::api();
+    let keys = [c"arena_extend_strategy".as_ptr()];
+    let values = [1usize]; // kSameAsRequested
+    let mut cfg = std::ptr::null_mut();
+    let info = MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Arena, MemoryType::Default)?;
+    // SAFETY: plain ONNX Runtime C API calls on live objects: the key/value arrays outlive the
+    // call, `cfg` is released once the allocator (which copies it) is registered, and `env` is
+    // the environment every session of this process is built on.
+    unsafe {
+        ort::Error::result_from_status((api.CreateArenaCfgV2)(keys.as_ptr(), values.as_ptr(), keys.len(), &mut cfg))?;
+        let registered = ort::Error::result_from_status((api.CreateAndRegisterAllocator)(env.ptr().cast_mut(), info.ptr(), cfg));
+        (api.ReleaseArenaCfg)(cfg);
+        registered
+    }
 }
 
 /// The library the environment was loaded from, if it is loaded.

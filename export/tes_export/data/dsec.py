@@ -4,7 +4,10 @@ Mirrors ``tes_events::dsec`` (Rust): same windows, same rectification, same drop
 
     seq = DsecSequence(root)              # windows end at disparity/timestamps.txt (or test csv)
     w = seq[i]                            # dict: t0, t1, left, right (dicts x, y, t, p), gt, file_index
-    e = seq.voxel(i, bins=15)             # (left, right) normalised voxel grids [15, 480, 640]
+    e = seq.voxel(i, bins=15)             # (left, right) normalised voxel grids [15, H, W]
+
+The frame size is the rectify map's (``rectify_map.h5`` ``[H, W, 2]``; DSEC: 480 x 640); without
+rectification it is ``height`` x ``width`` (default 480 x 640).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import numpy as np
 
 from .voxel import voxel_grid
 
-HEIGHT, WIDTH = 480, 640
+HEIGHT, WIDTH = 480, 640  # DSEC's frame
 
 
 def _h5():
@@ -63,13 +66,33 @@ def write_disparity_png(path, disparity: np.ndarray) -> None:
     tmp.replace(path)
 
 
-class DsecCamera:
-    """One camera's events.h5 (and rectify map), sliced by ms_to_idx."""
+def rectify_map_size(path) -> tuple[int, int]:
+    """(H, W) of a ``rectify_map.h5`` (``rectify_map`` ``[H, W, 2]``), without reading the map."""
+    h5py = _h5()
+    with h5py.File(path, "r") as f:
+        if "rectify_map" not in f:
+            raise KeyError(f"{path}: missing dataset `rectify_map`")
+        shape = f["rectify_map"].shape
+    if len(shape) != 3 or shape[2] != 2 or shape[0] < 1 or shape[1] < 1:
+        raise ValueError(f"{path}: rectify_map has shape {shape}, expected (H, W, 2)")
+    return int(shape[0]), int(shape[1])
 
-    def __init__(self, events_h5, rectify_map_h5=None, height: int = HEIGHT, width: int = WIDTH):
+
+class DsecCamera:
+    """One camera's events.h5 (and rectify map), sliced by ms_to_idx. The frame is the rectify
+    map's size; ``height`` / ``width``, when given, must match it (without a map they are the
+    frame, default 480 x 640)."""
+
+    def __init__(self, events_h5, rectify_map_h5=None, height: int | None = None, width: int | None = None):
         h5py = _h5()
         self.path = Path(events_h5)
-        self.height, self.width = height, width
+        if rectify_map_h5 is not None:
+            mh, mw = rectify_map_size(rectify_map_h5)
+            if (height is not None and height != mh) or (width is not None and width != mw):
+                raise ValueError(f"{rectify_map_h5}: rectify_map has shape ({mh}, {mw}, 2), expected ({height}, {width}, 2)")
+            height, width = mh, mw
+        self.height = HEIGHT if height is None else int(height)
+        self.width = WIDTH if width is None else int(width)
         self.file = h5py.File(self.path, "r")
         for k in ("events/x", "events/y", "events/t", "events/p", "ms_to_idx", "t_offset"):
             if k not in self.file:
@@ -86,10 +109,7 @@ class DsecCamera:
         self.rectify_map = None
         if rectify_map_h5 is not None:
             with h5py.File(rectify_map_h5, "r") as f:
-                m = np.asarray(f["rectify_map"][()], dtype=np.float32)
-            if m.shape != (height, width, 2):
-                raise ValueError(f"{rectify_map_h5}: rectify_map has shape {m.shape}, expected ({height}, {width}, 2)")
-            self.rectify_map = m
+                self.rectify_map = np.asarray(f["rectify_map"][()], dtype=np.float32)
 
     def time_range(self):
         if self.n == 0:
@@ -141,13 +161,13 @@ class DsecCamera:
 class DsecSequence:
     """A DSEC sequence folder: windows [t1 - window_us, t1) at each disparity timestamp, or at
     each test csv row (``test_csv``, default ``SEQ/test_timestamps.csv`` if present), or, with
-    neither, back-to-back windows over the time both cameras have events."""
+    neither, back-to-back windows over the time both cameras have events. The frame is the
+    left rectify map's size (both maps must agree); ``height`` / ``width`` as in DsecCamera."""
 
     def __init__(self, root, window_us: int = 50_000, test_csv=None, rectify: bool = True,
-                 height: int = HEIGHT, width: int = WIDTH):
+                 height: int | None = None, width: int | None = None):
         self.root = Path(root)
         self.window_us = int(window_us)
-        self.height, self.width = height, width
         cams = []
         for side in ("left", "right"):
             d = self.root / "events" / side
@@ -158,6 +178,10 @@ class DsecSequence:
                 raise FileNotFoundError(f"{self.root}: missing events/{side}/rectify_map.h5")
             cams.append(DsecCamera(d / "events.h5", rect if rectify else None, height, width))
         self.left, self.right = cams
+        self.height, self.width = self.left.height, self.left.width
+        if (self.right.height, self.right.width) != (self.height, self.width):
+            raise ValueError(f"{self.root}: the left rectify map is {self.height}x{self.width}, "
+                             f"the right one {self.right.height}x{self.right.width}")
         if test_csv is None and (self.root / "test_timestamps.csv").is_file():
             test_csv = self.root / "test_timestamps.csv"
         self.gt_pngs = []

@@ -15,10 +15,10 @@ pub struct RunArgs {
     /// Input: a voxel-grid sequence (`.npy` [T,2,B,H,W], or `.safetensors` with `voxel_left`,
     /// `voxel_right` [T,B,H,W] and optionally `t_us` [T]), a DSEC sequence folder, an MVSEC
     /// `*_data.hdf5` (its `*_gt.hdf5` beside it, else the same file), an `.npz` event pair, or
-    /// two AEDAT4 files (`L,R` or `--events L --events-right R`)
+    /// two AEDAT4 (or per-camera `.npy` / `.npz` event) files (`L,R` or `--events L --events-right R`)
     #[arg(long)]
     pub events: String,
-    /// Right camera's AEDAT4 file (with `--events` the left one)
+    /// Right camera's AEDAT4 (or `.npy` / `.npz`) file (with `--events` the left one)
     #[arg(long)]
     pub events_right: Option<PathBuf>,
     /// Output directory (must not exist; written to a temporary sibling, then renamed)
@@ -37,6 +37,10 @@ pub struct RunArgs {
     /// Write the DSEC benchmark layout for a DSEC test sequence here, then check it
     #[arg(long)]
     pub dsec_submission: Option<PathBuf>,
+    /// DSEC test csv (`# timestamp_us, file_index`): a file, or the folder of `<sequence>.csv`
+    /// files the benchmark ships; default `SEQ/test_timestamps.csv` when it exists
+    #[arg(long)]
+    pub test_csv: Option<PathBuf>,
     /// Intra-op threads (ONNX Runtime and the Rust kernels)
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -59,7 +63,7 @@ struct Frame {
 /// Where frames come from.
 enum Source {
     Voxels { left: ArrayD<f32>, right: ArrayD<f32>, t_us: Option<Vec<i64>>, next: usize },
-    Events { src: Box<dyn WindowSource>, gridder: tes_events::VoxelGridder, sensor: SensorSize },
+    Events { src: Box<dyn WindowSource>, gridder: tes_events::VoxelGridder, sensor: SensorSize, outside_grid: u64 },
 }
 
 impl Source {
@@ -85,18 +89,29 @@ impl Source {
                     file_index: None,
                 }))
             }
-            Source::Events { src, gridder, sensor } => {
+            Source::Events { src, gridder, sensor, outside_grid } => {
                 let Some(w) = src.next_window()? else { return Ok(None) };
                 let shape = [0usize, sensor.height, sensor.width];
-                let grid = |ev: &tes_events::Events, g: &mut tes_events::VoxelGridder| -> Result<ArrayD<f32>> {
-                    let (v, _) = g.grid(ev, w.t_start_us, w.t_end_us)?;
+                let mut grid = |ev: &tes_events::Events| -> Result<ArrayD<f32>> {
+                    let (v, drops) = gridder.grid(ev, w.t_start_us, w.t_end_us)?;
+                    *outside_grid += drops.outside_grid;
                     Ok(ArrayD::from_shape_vec(IxDyn(&[v.bins, shape[1], shape[2]]), v.data)?)
                 };
-                let left = grid(&w.left, gridder)?;
-                let right = grid(&w.right, gridder)?;
+                let left = grid(&w.left)?;
+                let right = grid(&w.right)?;
                 Ok(Some(Frame { left, right, t_us: Some(w.t_end_us), file_index: w.file_index }))
             }
         }
+    }
+
+    /// What the event readers and the voxel grid dropped, for the summary line.
+    fn drops_summary(&self) -> Option<String> {
+        let Source::Events { src, outside_grid, .. } = self else { return None };
+        let d = src.drops();
+        Some(format!(
+            "dropped {} event(s) outside the sensor and {} outside the voxel grid; {} empty left, {} empty right window(s)",
+            d.outside_sensor, outside_grid, d.empty_left_windows, d.empty_right_windows
+        ))
     }
 }
 
@@ -144,7 +159,14 @@ fn mvsec_gt_path(data: &Path) -> PathBuf {
     data.to_path_buf()
 }
 
-fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Option<(String, tes_events::submission::TestSet)>)> {
+fn extension(p: &Path) -> String {
+    p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default()
+}
+
+/// The DSEC test rows for `--dsec-submission`, by sequence name (the folder's name).
+type Tests = Option<(String, tes_events::submission::TestSet)>;
+
+fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
     let size = model.input_size();
     let sensor = SensorSize { height: size.height as usize, width: size.width as usize };
     let bins = model.bins();
@@ -153,30 +175,58 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Option<(String,
         (None, Some((l, r))) => (PathBuf::from(l), Some(PathBuf::from(r))),
         (None, None) => (PathBuf::from(&args.events), None),
     };
-    let ext = first.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+    let ext = extension(&first);
     let events_source = |src: Box<dyn WindowSource>| -> Result<Source> {
         let s = src.sensor_size();
         if s != sensor {
             bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
         }
-        Ok(Source::Events { src, gridder: tes_events::VoxelGridder::new(bins, s.height, s.width)?, sensor: s })
+        Ok(Source::Events { src, gridder: tes_events::VoxelGridder::new(bins, s.height, s.width)?, sensor: s, outside_grid: 0 })
     };
-    if let Some(right) = second {
-        let src = tes_events::aedat4::Aedat4Pair::open(&first, &right, args.window_us)?;
-        return Ok((events_source(Box::new(src))?, None));
+    let is_dsec = second.is_none() && first.is_dir();
+    if !is_dsec && args.dsec_submission.is_some() {
+        bail!("--dsec-submission needs a DSEC sequence folder as --events");
     }
-    if first.is_dir() {
-        let opts = tes_events::dsec::DsecOptions { window_us: args.window_us, ..Default::default() };
+    if !is_dsec && args.test_csv.is_some() {
+        bail!("--test-csv needs a DSEC sequence folder as --events");
+    }
+    if let Some(right) = second {
+        let per_camera = |p: &Path| matches!(extension(p).as_str(), "npy" | "npz");
+        let src: Box<dyn WindowSource> = if per_camera(&first) && per_camera(&right) {
+            // One event file per camera (.npy [N, 4] or .npz x, y, t, p): no size inside, the model's.
+            Box::new(tes_events::memory::open_camera_files(&first, &right, sensor, args.window_us)?)
+        } else {
+            Box::new(tes_events::aedat4::Aedat4Pair::open(&first, &right, args.window_us)?)
+        };
+        return Ok((events_source(src)?, None));
+    }
+    if is_dsec {
+        let name = first
+            .canonicalize()
+            .with_context(|| format!("reading {}", first.display()))?
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
+        // The rectified frame is the rectify map's (480 x 640 for DSEC itself).
+        let s = tes_events::dsec::sequence_sensor_size(&first)?;
+        if s != sensor {
+            bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
+        }
+        let dsec_size = tes_events::dsec::DSEC_SIZE;
+        if args.dsec_submission.is_some() && s != dsec_size {
+            bail!("--dsec-submission: the benchmark takes {}x{} disparity, this sequence is {}x{}", dsec_size.height, dsec_size.width, s.height, s.width);
+        }
+        let test_csv = match &args.test_csv {
+            Some(p) if p.is_dir() => Some(p.join(format!("{name}.csv"))),
+            Some(p) => Some(p.clone()),
+            None => None,
+        };
+        let opts = tes_events::dsec::DsecOptions { window_us: args.window_us, sensor: s, test_csv: test_csv.clone(), ..Default::default() };
         let seq = tes_events::dsec::DsecSequence::open(&first, &opts)?;
         let tests = if args.dsec_submission.is_some() {
-            let csv = first.join("test_timestamps.csv");
+            let csv = test_csv.unwrap_or_else(|| first.join("test_timestamps.csv"));
             let rows = tes_events::dsec::read_test_csv(&csv)
-                .with_context(|| format!("--dsec-submission needs a DSEC test sequence ({} )", csv.display()))?;
-            let name = first
-                .canonicalize()?
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
+                .with_context(|| format!("--dsec-submission needs the sequence's test csv (--test-csv, or {})", first.join("test_timestamps.csv").display()))?;
             let mut set = tes_events::submission::TestSet::new();
             set.insert(name.clone(), rows);
             Some((name, set))
@@ -184,9 +234,6 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Option<(String,
             None
         };
         return Ok((events_source(Box::new(seq))?, tests));
-    }
-    if args.dsec_submission.is_some() {
-        bail!("--dsec-submission needs a DSEC sequence folder as --events");
     }
     let source = match ext.as_str() {
         "npy" => {
@@ -219,7 +266,7 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Option<(String,
             events_source(Box::new(tes_events::memory::open_pair_npz(&first, Some(s), args.window_us)?))?
         }
         _ => bail!(
-            "--events {}: expected a .npy / .safetensors voxel sequence, a DSEC folder, an MVSEC .hdf5, an .npz, or two .aedat4 files",
+            "--events {}: expected a .npy / .safetensors voxel sequence, a DSEC folder, an MVSEC .hdf5, an .npz, or two .aedat4 (or per-camera .npy / .npz) files",
             first.display()
         ),
     };
@@ -327,6 +374,15 @@ fn step(stream: &mut Stream, f: &Frame) -> Result<ndarray::Array2<f32>> {
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
+    if let Some(sub) = &args.dsec_submission {
+        // Both are staged as `.{name}.partial-{pid}` beside themselves: one path for both would clash.
+        if sub == &args.out {
+            bail!("--dsec-submission and --out must be different folders");
+        }
+        if sub.exists() {
+            bail!("{} already exists; choose another --dsec-submission or remove it", sub.display());
+        }
+    }
     let model = Model::load(&args.package, args.backend, &model_options(args.mode, args.threads, &args.ort_lib))
         .with_context(|| format!("loading {}", args.package.display()))?;
     let (mut source, tests) = open_source(&args, &model)?;
@@ -350,7 +406,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let mut stream = model.stream();
     let mut timestamps = String::new();
     let mut i = 0usize;
-    while let Some(frame) = source.next()? {
+    while let Some(frame) = source.next().with_context(|| format!("reading frame {i}"))? {
         let disp = step(&mut stream, &frame).with_context(|| format!("frame {i}"))?;
         let (h, w) = disp.dim();
         let values = disp.as_slice().expect("standard layout");
@@ -378,10 +434,20 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     if i == 0 {
-        bail!("the input has no frames");
+        bail!("the input has no frames (for events: no window where both cameras have data)");
     }
     std::fs::write(staging.dir.join("frames.txt"), timestamps)?;
-    staging.commit()?;
+    // The submission is checked before `out` appears, so a failed check leaves neither.
+    let report = match (submission, &tests) {
+        (Some(sub), Some((_, set))) => Some(sub.finish(set)?),
+        _ => None,
+    };
+    if let Err(e) = staging.commit() {
+        if let (Some(_), Some(p)) = (&report, &args.dsec_submission) {
+            let _ = std::fs::remove_dir_all(p);
+        }
+        return Err(e);
+    }
     eprintln!(
         "wrote {i} frames to {} ({} {}, {} reset(s))",
         args.out.display(),
@@ -389,8 +455,10 @@ pub fn run(args: RunArgs) -> Result<()> {
         model.mode().name(),
         stream.resets()
     );
-    if let (Some(sub), Some((_, set))) = (submission, &tests) {
-        let report = sub.finish(set)?;
+    if let Some(line) = source.drops_summary() {
+        eprintln!("{line}");
+    }
+    if let Some(report) = report {
         eprintln!(
             "DSEC submission {}: {} sequence(s), {} files, checker passed",
             args.dsec_submission.as_ref().expect("given").display(),
