@@ -1,6 +1,6 @@
 use rayon::prelude::*;
 
-use crate::{check_len, element_count, KernelError};
+use crate::{KernelError, check_len, element_count};
 
 /// Pixels whose softmax statistics are accumulated together (stack arrays, vectorised loops).
 const BLOCK: usize = 256;
@@ -21,11 +21,7 @@ const Z_MIN: f32 = -88.0;
 /// A `-inf` logit is a zero probability (contributes 0); a NaN or `+inf` logit makes its
 /// pixel's entropy NaN. Errors: [`KernelError::Shape`] when `logits_shape[1] != 1`,
 /// [`KernelError::BufferLength`].
-pub fn entropy(
-    logits: &[f32],
-    logits_shape: [usize; 5],
-    out: &mut [f32],
-) -> Result<(), KernelError> {
+pub fn entropy(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32]) -> Result<(), KernelError> {
     let [n, one, d, h, w] = logits_shape;
     if one != 1 {
         return Err(KernelError::Shape {
@@ -47,16 +43,11 @@ pub fn entropy(
         out.fill(f32::NAN);
         return Ok(());
     }
-    out.par_chunks_mut(plane)
-        .zip(logits.par_chunks(d * plane))
-        .for_each(|(out_plane, volume)| {
-            out_plane
-                .par_chunks_mut(BLOCK)
-                .enumerate()
-                .for_each(|(b, out_block)| {
-                    entropy_block(volume, d, plane, b * BLOCK, out_block);
-                });
+    out.par_chunks_mut(plane).zip(logits.par_chunks(d * plane)).for_each(|(out_plane, volume)| {
+        out_plane.par_chunks_mut(BLOCK).enumerate().for_each(|(b, out_block)| {
+            entropy_block(volume, d, plane, b * BLOCK, out_block);
         });
+    });
     Ok(())
 }
 
@@ -136,10 +127,7 @@ mod tests {
         while x <= 0.0 {
             let want = (x as f64).exp();
             let got = exp_le0(x) as f64;
-            assert!(
-                (got - want).abs() <= 4e-7 * want + 1e-38,
-                "{x}: {got} vs {want}"
-            );
+            assert!((got - want).abs() <= 4e-7 * want + 1e-38, "{x}: {got} vs {want}");
             x += 0.0137;
         }
         assert_eq!(exp_le0(0.0), 1.0);
@@ -161,15 +149,9 @@ mod tests {
         entropy(&logits, [n, 1, d, h, w], &mut out).unwrap();
         for ni in 0..n {
             for p in 0..h * w {
-                let col: Vec<f64> = (0..d)
-                    .map(|di| logits[(ni * d + di) * h * w + p] as f64)
-                    .collect();
+                let col: Vec<f64> = (0..d).map(|di| logits[(ni * d + di) * h * w + p] as f64).collect();
                 let want = reference(&col);
-                assert!(
-                    (out[ni * h * w + p] as f64 - want).abs() < 2e-6,
-                    "{} vs {want}",
-                    out[ni * h * w + p]
-                );
+                assert!((out[ni * h * w + p] as f64 - want).abs() < 2e-6, "{} vs {want}", out[ni * h * w + p]);
             }
         }
     }
@@ -199,17 +181,8 @@ mod tests {
     #[test]
     fn shape_errors() {
         let mut out = [0.0; 4];
-        assert!(matches!(
-            entropy(&[0.0; 16], [1, 2, 2, 2, 2], &mut out),
-            Err(KernelError::Shape { .. })
-        ));
-        assert!(matches!(
-            entropy(&[0.0; 15], [1, 1, 4, 2, 2], &mut out),
-            Err(KernelError::BufferLength { .. })
-        ));
-        assert!(matches!(
-            entropy(&[0.0; 16], [1, 1, 4, 2, 2], &mut out[..3]),
-            Err(KernelError::BufferLength { .. })
-        ));
+        assert!(matches!(entropy(&[0.0; 16], [1, 2, 2, 2, 2], &mut out), Err(KernelError::Shape { .. })));
+        assert!(matches!(entropy(&[0.0; 15], [1, 1, 4, 2, 2], &mut out), Err(KernelError::BufferLength { .. })));
+        assert!(matches!(entropy(&[0.0; 16], [1, 1, 4, 2, 2], &mut out[..3]), Err(KernelError::BufferLength { .. })));
     }
 }

@@ -1,6 +1,6 @@
 use rayon::prelude::*;
 
-use crate::{check_len, element_count, KernelError};
+use crate::{KernelError, check_len, element_count};
 
 /// Entropy-based cost fusion (paper Sec. 3.3, "Weighted sum of C_t and C̃_t finalizes the cost
 /// fusion"): `out(n,c,d,h,w) = w(n,0,h,w) * cost(n,c,d,h,w) + w(n,1,h,w) * warped_cost(n,c,d,h,w)`,
@@ -55,15 +55,7 @@ mod tests {
         let w = [1.0, 0.25, 0.0, 0.5];
         let mut out = vec![0.0; 8];
         entropy_fusion(&cost, &warped, [1, 2, 2, 1, 2], &w, &mut out).unwrap();
-        let want: Vec<f32> = (0..8)
-            .map(|i| {
-                if i % 2 == 0 {
-                    i as f32
-                } else {
-                    0.25 * i as f32 + 5.0
-                }
-            })
-            .collect();
+        let want: Vec<f32> = (0..8).map(|i| if i % 2 == 0 { i as f32 } else { 0.25 * i as f32 + 5.0 }).collect();
         assert_eq!(out, want);
     }
 
@@ -81,20 +73,8 @@ mod tests {
     fn length_mismatches_are_errors() {
         let mut out = vec![0.0; 8];
         let e = entropy_fusion(&[0.0; 8], &[0.0; 7], [1, 2, 2, 1, 2], &[0.0; 4], &mut out);
-        assert!(matches!(
-            e,
-            Err(KernelError::BufferLength {
-                name: "EntropyFusion warped_cost",
-                ..
-            })
-        ));
+        assert!(matches!(e, Err(KernelError::BufferLength { name: "EntropyFusion warped_cost", .. })));
         let e = entropy_fusion(&[0.0; 8], &[0.0; 8], [1, 2, 2, 1, 2], &[0.0; 2], &mut out);
-        assert!(matches!(
-            e,
-            Err(KernelError::BufferLength {
-                name: "EntropyFusion w",
-                ..
-            })
-        ));
+        assert!(matches!(e, Err(KernelError::BufferLength { name: "EntropyFusion w", .. })));
     }
 }

@@ -13,20 +13,12 @@ fn concrete<const R: usize>(
     shape: &[i64],
 ) -> Result<[usize; R], KernelError> {
     if shape.len() != R {
-        return Err(KernelError::Rank {
-            op,
-            input,
-            expected: R,
-            got: shape.to_vec(),
-        });
+        return Err(KernelError::Rank { op, input, expected: R, got: shape.to_vec() });
     }
     let mut out = [0usize; R];
     for (o, &d) in out.iter_mut().zip(shape) {
-        *o = usize::try_from(d).map_err(|_| KernelError::UnknownDim {
-            op,
-            input,
-            got: shape.to_vec(),
-        })?;
+        *o = usize::try_from(d)
+            .map_err(|_| KernelError::UnknownDim { op, input, got: shape.to_vec() })?;
     }
     Ok(out)
 }
@@ -41,12 +33,7 @@ fn expect(
     if ok {
         Ok(())
     } else {
-        Err(KernelError::Shape {
-            op,
-            input,
-            expected: expected(),
-            got: got.to_vec(),
-        })
+        Err(KernelError::Shape { op, input, expected: expected(), got: got.to_vec() })
     }
 }
 
@@ -56,13 +43,7 @@ pub fn spatial_warp(x: &[i64], flow: &[i64]) -> Result<[usize; 4], KernelError> 
     let xs = concrete::<4>(OP, "x", x)?;
     let fs = concrete::<4>(OP, "flow", flow)?;
     let [n, _, h, w] = xs;
-    expect(
-        OP,
-        "flow",
-        fs == [n, 2, h, w],
-        || format!("[{n}, 2, {h}, {w}]"),
-        flow,
-    )?;
+    expect(OP, "flow", fs == [n, 2, h, w], || format!("[{n}, 2, {h}, {w}]"), flow)?;
     Ok(xs)
 }
 
@@ -72,13 +53,7 @@ pub fn cost_volume_warp(cost: &[i64], sf: &[i64]) -> Result<[usize; 5], KernelEr
     let cs = concrete::<5>(OP, "cost", cost)?;
     let ss = concrete::<4>(OP, "sf", sf)?;
     let [n, _, _, h, w] = cs;
-    expect(
-        OP,
-        "sf",
-        ss == [n, 4, h, w],
-        || format!("[{n}, 4, {h}, {w}]"),
-        sf,
-    )?;
+    expect(OP, "sf", ss == [n, 4, h, w], || format!("[{n}, 4, {h}, {w}]"), sf)?;
     Ok(cs)
 }
 
@@ -87,13 +62,7 @@ pub fn entropy(logits: &[i64]) -> Result<[usize; 5], KernelError> {
     const OP: &str = "Entropy";
     let ls = concrete::<5>(OP, "logits", logits)?;
     let [n, _, d, h, w] = ls;
-    expect(
-        OP,
-        "logits",
-        ls[1] == 1,
-        || format!("[{n}, 1, {d}, {h}, {w}]"),
-        logits,
-    )?;
+    expect(OP, "logits", ls[1] == 1, || format!("[{n}, 1, {d}, {h}, {w}]"), logits)?;
     Ok(ls)
 }
 
@@ -104,39 +73,20 @@ pub fn entropy_output(logits: [usize; 5]) -> [usize; 4] {
 
 /// `EntropyFusion(cost [N,C,D,H,W], warped_cost [N,C,D,H,W], w [N,2,H,W])`: returns
 /// `[N,C,D,H,W]`.
-pub fn entropy_fusion(
-    cost: &[i64],
-    warped_cost: &[i64],
-    w: &[i64],
-) -> Result<[usize; 5], KernelError> {
+pub fn entropy_fusion(cost: &[i64], warped_cost: &[i64], w: &[i64]) -> Result<[usize; 5], KernelError> {
     const OP: &str = "EntropyFusion";
     let cs = concrete::<5>(OP, "cost", cost)?;
     let ws = concrete::<5>(OP, "warped_cost", warped_cost)?;
     let fs = concrete::<4>(OP, "w", w)?;
-    expect(
-        OP,
-        "warped_cost",
-        ws == cs,
-        || format!("{cs:?}"),
-        warped_cost,
-    )?;
+    expect(OP, "warped_cost", ws == cs, || format!("{cs:?}"), warped_cost)?;
     let [n, _, _, h, wd] = cs;
-    expect(
-        OP,
-        "w",
-        fs == [n, 2, h, wd],
-        || format!("[{n}, 2, {h}, {wd}]"),
-        w,
-    )?;
+    expect(OP, "w", fs == [n, 2, h, wd], || format!("[{n}, 2, {h}, {wd}]"), w)?;
     Ok(cs)
 }
 
 /// Converts a `usize` shape (tract) to the `i64` form these checks take.
 pub fn to_i64(shape: &[usize]) -> Vec<i64> {
-    shape
-        .iter()
-        .map(|&d| i64::try_from(d).unwrap_or(i64::MAX))
-        .collect()
+    shape.iter().map(|&d| i64::try_from(d).unwrap_or(i64::MAX)).collect()
 }
 
 #[cfg(test)]
@@ -145,18 +95,9 @@ mod tests {
 
     #[test]
     fn accepts_contract_shapes() {
-        assert_eq!(
-            spatial_warp(&[1, 12, 66, 87], &[1, 2, 66, 87]).unwrap(),
-            [1, 12, 66, 87]
-        );
-        assert_eq!(
-            cost_volume_warp(&[1, 3, 4, 5, 6], &[1, 4, 5, 6]).unwrap(),
-            [1, 3, 4, 5, 6]
-        );
-        assert_eq!(
-            entropy_output(entropy(&[2, 1, 4, 5, 6]).unwrap()),
-            [2, 1, 5, 6]
-        );
+        assert_eq!(spatial_warp(&[1, 12, 66, 87], &[1, 2, 66, 87]).unwrap(), [1, 12, 66, 87]);
+        assert_eq!(cost_volume_warp(&[1, 3, 4, 5, 6], &[1, 4, 5, 6]).unwrap(), [1, 3, 4, 5, 6]);
+        assert_eq!(entropy_output(entropy(&[2, 1, 4, 5, 6]).unwrap()), [2, 1, 5, 6]);
         assert_eq!(
             entropy_fusion(&[1, 3, 4, 5, 6], &[1, 3, 4, 5, 6], &[1, 2, 5, 6]).unwrap(),
             [1, 3, 4, 5, 6]
@@ -165,30 +106,12 @@ mod tests {
 
     #[test]
     fn rejects_mismatches() {
-        assert!(matches!(
-            spatial_warp(&[1, 3, 4, 5], &[1, 2, 5, 4]),
-            Err(KernelError::Shape { .. })
-        ));
-        assert!(matches!(
-            spatial_warp(&[1, 3, 4, 5], &[1, 3, 4, 5]),
-            Err(KernelError::Shape { .. })
-        ));
-        assert!(matches!(
-            spatial_warp(&[1, 3, 4], &[1, 2, 4, 5]),
-            Err(KernelError::Rank { .. })
-        ));
-        assert!(matches!(
-            spatial_warp(&[1, 3, -1, 5], &[1, 2, 4, 5]),
-            Err(KernelError::UnknownDim { .. })
-        ));
-        assert!(matches!(
-            cost_volume_warp(&[1, 3, 4, 5, 6], &[1, 2, 5, 6]),
-            Err(KernelError::Shape { .. })
-        ));
-        assert!(matches!(
-            entropy(&[1, 2, 4, 5, 6]),
-            Err(KernelError::Shape { .. })
-        ));
+        assert!(matches!(spatial_warp(&[1, 3, 4, 5], &[1, 2, 5, 4]), Err(KernelError::Shape { .. })));
+        assert!(matches!(spatial_warp(&[1, 3, 4, 5], &[1, 3, 4, 5]), Err(KernelError::Shape { .. })));
+        assert!(matches!(spatial_warp(&[1, 3, 4], &[1, 2, 4, 5]), Err(KernelError::Rank { .. })));
+        assert!(matches!(spatial_warp(&[1, 3, -1, 5], &[1, 2, 4, 5]), Err(KernelError::UnknownDim { .. })));
+        assert!(matches!(cost_volume_warp(&[1, 3, 4, 5, 6], &[1, 2, 5, 6]), Err(KernelError::Shape { .. })));
+        assert!(matches!(entropy(&[1, 2, 4, 5, 6]), Err(KernelError::Shape { .. })));
         assert!(matches!(
             entropy_fusion(&[1, 3, 4, 5, 6], &[1, 3, 3, 5, 6], &[1, 2, 5, 6]),
             Err(KernelError::Shape { .. })

@@ -19,11 +19,7 @@ fn spatial_warp_matches_torch() {
     let v = load("spatial_warp");
     assert!(cases(&v).len() >= 4);
     for k in cases(&v) {
-        let (x, flow, want) = (
-            &v[&format!("{k}/x")],
-            &v[&format!("{k}/flow")],
-            &v[&format!("{k}/out")],
-        );
+        let (x, flow, want) = (&v[&format!("{k}/x")], &v[&format!("{k}/flow")], &v[&format!("{k}/out")]);
         let mut out = vec![f32::NAN; want.data.len()];
         tes_kernels::spatial_warp(&x.data, arr4(&x.shape), &flow.data, &mut out).unwrap();
         assert_close(&out, &want.data, 1e-5, &format!("spatial_warp/{k}"));
@@ -35,11 +31,7 @@ fn cost_volume_warp_matches_torch() {
     let v = load("cost_volume_warp");
     assert!(cases(&v).len() >= 3);
     for k in cases(&v) {
-        let (cost, sf, want) = (
-            &v[&format!("{k}/cost")],
-            &v[&format!("{k}/sf")],
-            &v[&format!("{k}/out")],
-        );
+        let (cost, sf, want) = (&v[&format!("{k}/cost")], &v[&format!("{k}/sf")], &v[&format!("{k}/out")]);
         let mut out = vec![f32::NAN; want.data.len()];
         tes_kernels::cost_volume_warp(&cost.data, arr5(&cost.shape), &sf.data, &mut out).unwrap();
         assert_close(&out, &want.data, 1e-5, &format!("cost_volume_warp/{k}"));
@@ -65,14 +57,8 @@ fn entropy_fusion_matches_torch() {
     for k in cases(&v) {
         let g = |t: &str| &v[&format!("{k}/{t}")];
         let mut out = vec![f32::NAN; g("out").data.len()];
-        tes_kernels::entropy_fusion(
-            &g("cost").data,
-            &g("warped_cost").data,
-            arr5(&g("cost").shape),
-            &g("w").data,
-            &mut out,
-        )
-        .unwrap();
+        tes_kernels::entropy_fusion(&g("cost").data, &g("warped_cost").data, arr5(&g("cost").shape), &g("w").data, &mut out)
+            .unwrap();
         assert_close(&out, &g("out").data, 1e-5, &format!("entropy_fusion/{k}"));
     }
 }
@@ -82,22 +68,10 @@ fn spatial_warp_passes_onnx_gridsample_cases() {
     let v = load("gridsample");
     assert!(!cases(&v).is_empty());
     for k in cases(&v) {
-        let (x, flow, want) = (
-            &v[&format!("{k}/x")],
-            &v[&format!("{k}/flow")],
-            &v[&format!("{k}/expected")],
-        );
+        let (x, flow, want) = (&v[&format!("{k}/x")], &v[&format!("{k}/flow")], &v[&format!("{k}/expected")]);
         let mut out = vec![f32::NAN; x.data.len()];
         tes_kernels::spatial_warp(&x.data, arr4(&x.shape), &flow.data, &mut out).unwrap();
-        let out = testdata::Array {
-            shape: x.shape.clone(),
-            data: out,
-        };
-        assert_close(
-            &crop(&out, want.shape[2], want.shape[3]),
-            &want.data,
-            1e-5,
-            &k,
-        );
+        let out = testdata::Array { shape: x.shape.clone(), data: out };
+        assert_close(&crop(&out, want.shape[2], want.shape[3]), &want.data, 1e-5, &k);
     }
 }
