@@ -143,9 +143,7 @@ fn meta_err(key: &str, message: impl Into<String>) -> GraphError {
 
 /// Static shape of a value info, if every dimension is a known size.
 pub fn static_shape(vi: &pb::ValueInfoProto) -> Option<(i32, Vec<i64>)> {
-    let t = match vi.r#type.as_ref()?.value.as_ref()? {
-        pb::type_proto::Value::TensorType(t) => t,
-    };
+    let pb::type_proto::Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
     let dims = t
         .shape
         .as_ref()?
@@ -161,9 +159,7 @@ pub fn static_shape(vi: &pb::ValueInfoProto) -> Option<(i32, Vec<i64>)> {
 
 /// The shape of a value info as manifest dims (`None`: no shape given).
 pub fn value_info_dims(vi: &pb::ValueInfoProto) -> Option<(i32, Option<Vec<Dim>>)> {
-    let t = match vi.r#type.as_ref()?.value.as_ref()? {
-        pb::type_proto::Value::TensorType(t) => t,
-    };
+    let pb::type_proto::Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
     let shape = t.shape.as_ref().map(|s| {
         s.dim
             .iter()

@@ -144,7 +144,7 @@ impl Operator for SpatialWarp {
             let (xs, x) = x_value.try_extract_tensor::<f32>()?;
             let flow_value = input(ctx, 1, "SpatialWarp")?;
             let (fs, flow) = flow_value.try_extract_tensor::<f32>()?;
-            let shape = shapes::spatial_warp(&xs, &fs).map_err(kernel_error)?;
+            let shape = shapes::spatial_warp(xs, fs).map_err(kernel_error)?;
             with_output(ctx, &shape, "SpatialWarp", |out| tes_kernels::spatial_warp(x, shape, flow, out))
         }))
     }
@@ -186,7 +186,7 @@ impl Operator for CostVolumeWarp {
             let (cs, cost) = cost_value.try_extract_tensor::<f32>()?;
             let sf_value = input(ctx, 1, "CostVolumeWarp")?;
             let (ss, sf) = sf_value.try_extract_tensor::<f32>()?;
-            let shape = shapes::cost_volume_warp(&cs, &ss).map_err(kernel_error)?;
+            let shape = shapes::cost_volume_warp(cs, ss).map_err(kernel_error)?;
             with_output(ctx, &shape, "CostVolumeWarp", |out| tes_kernels::cost_volume_warp(cost, shape, sf, out))
         }))
     }
@@ -225,7 +225,7 @@ impl Operator for Entropy {
         Ok(Box::new(|ctx: &ComputeContext| {
             let logits_value = input(ctx, 0, "Entropy")?;
             let (ls, logits) = logits_value.try_extract_tensor::<f32>()?;
-            let shape = shapes::entropy(&ls).map_err(kernel_error)?;
+            let shape = shapes::entropy(ls).map_err(kernel_error)?;
             with_output(ctx, &shapes::entropy_output(shape), "Entropy", |out| tes_kernels::entropy(logits, shape, out))
         }))
     }
@@ -271,7 +271,7 @@ impl Operator for EntropyFusion {
             let (ws, warped) = warped_value.try_extract_tensor::<f32>()?;
             let w_value = input(ctx, 2, "EntropyFusion")?;
             let (fs, w) = w_value.try_extract_tensor::<f32>()?;
-            let shape = shapes::entropy_fusion(&cs, &ws, &fs).map_err(kernel_error)?;
+            let shape = shapes::entropy_fusion(cs, ws, fs).map_err(kernel_error)?;
             with_output(ctx, &shape, "EntropyFusion", |out| tes_kernels::entropy_fusion(cost, warped, shape, w, out))
         }))
     }
