@@ -13,8 +13,9 @@
 //!
 //! Every kernel takes plain row-major `f32` slices plus the shape of its first input, checks
 //! every length against that shape ([`KernelError`] on a mismatch, never a panic), and writes
-//! into a caller-provided output buffer: nothing is allocated per call. Work is split over
-//! planes with rayon (the global pool, or whatever pool the caller installs).
+//! into a caller-provided output buffer: nothing is allocated per element (the warps keep a
+//! few row buffers per worker task). Work is split over planes or bands of rows with rayon (the
+//! global pool, or whatever pool the caller installs).
 //!
 //! The runtimes' adapters see shapes of any rank; the functions in [`shapes`] validate those
 //! and give the output shape, so that ONNX Runtime, tract and Python onnxruntime refuse the same
