@@ -18,6 +18,20 @@ pub struct Array {
     pub data: Vec<f32>,
 }
 
+/// An array from a shape and its data.
+pub fn arr(shape: &[usize], data: Vec<f32>) -> Array {
+    Array { shape: shape.to_vec(), data }
+}
+
+/// Each operator's vector file (`testdata/<op>.safetensors`, graph `single_<op>.onnx`) and its
+/// input names, in order.
+pub const OPS: [(&str, &[&str]); 4] = [
+    ("spatial_warp", &["x", "flow"]),
+    ("cost_volume_warp", &["cost", "sf"]),
+    ("entropy", &["logits"]),
+    ("entropy_fusion", &["cost", "warped_cost", "w"]),
+];
+
 /// Every tensor of `testdata/<name>.safetensors`, keyed by name.
 pub fn load(name: &str) -> BTreeMap<String, Array> {
     let path = dir().join(format!("{name}.safetensors"));

@@ -87,7 +87,23 @@ class SyntheticSequence:
         return out
 
 
-class DsecFrames:
+class _RecordedFrames:
+    """Frames of a recorded sequence (``self.seq[i]``: left/right events, window, ground truth)
+    as training samples: voxel grids of ``self.bins`` bins at ``self.height x self.width``."""
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    def frame(self, i: int) -> dict:
+        w = self.seq[i]
+        vl, vr = (voxel_grid(*(w[s][k] for k in "xytp"), w["t0"], w["t1"], self.bins, self.height, self.width)
+                  for s in ("left", "right"))
+        return {"voxel_left": vl, "voxel_right": vr, "disparity": np.nan_to_num(w["gt"], nan=0.0),
+                "events_left": _events_array(w["left"], w["t0"], w["t1"]),
+                "events_right": _events_array(w["right"], w["t0"], w["t1"])}
+
+
+class DsecFrames(_RecordedFrames):
     """A DSEC training sequence folder (disparity at 10 Hz; GT NaN -> 0)."""
 
     def __init__(self, root, bins: int):
@@ -101,19 +117,8 @@ class DsecFrames:
         self.bins = bins
         self.height, self.width = self.seq.height, self.seq.width  # the rectify map's frame
 
-    def __len__(self) -> int:
-        return len(self.seq)
 
-    def frame(self, i: int) -> dict:
-        w = self.seq[i]
-        vl, vr = (voxel_grid(*(w[s][k] for k in "xytp"), w["t0"], w["t1"], self.bins, self.height, self.width)
-                  for s in ("left", "right"))
-        return {"voxel_left": vl, "voxel_right": vr, "disparity": np.nan_to_num(w["gt"], nan=0.0),
-                "events_left": _events_array(w["left"], w["t0"], w["t1"]),
-                "events_right": _events_array(w["right"], w["t0"], w["t1"])}
-
-
-class MvsecFrames:
+class MvsecFrames(_RecordedFrames):
     """One MVSEC indoor_flying sequence (``*_data.hdf5`` + ``*_gt.hdf5``), frames of DESIGN.md."""
 
     def __init__(self, data, gt, bins: int, frames):
@@ -123,17 +128,6 @@ class MvsecFrames:
             raise DatasetError(f"{data}: {e}") from e
         self.bins = bins
         self.height, self.width = mvsec_data.HEIGHT, mvsec_data.WIDTH
-
-    def __len__(self) -> int:
-        return len(self.seq)
-
-    def frame(self, i: int) -> dict:
-        w = self.seq[i]
-        vl, vr = (voxel_grid(*(w[s][k] for k in "xytp"), w["t0"], w["t1"], self.bins, self.height, self.width)
-                  for s in ("left", "right"))
-        return {"voxel_left": vl, "voxel_right": vr, "disparity": np.nan_to_num(w["gt"], nan=0.0),
-                "events_left": _events_array(w["left"], w["t0"], w["t1"]),
-                "events_right": _events_array(w["right"], w["t0"], w["t1"])}
 
 
 def _sequence_dirs(root: Path, marker: str) -> list[Path]:

@@ -1,6 +1,6 @@
 use rayon::prelude::*;
 
-use crate::gather::{lerp_gathered, TapRun, Taps, MAX_PLANE};
+use crate::gather::{LerpRun, TapRun, Taps, MAX_PLANE};
 use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Cost-volume warping function `W_c` (paper Eq. 3) with the disparity flow of Eq. 2.
@@ -89,11 +89,9 @@ struct StereoFlow<'a> {
 struct BandScratch {
     /// Bilinear taps of each pixel of the band, `[B, W]`.
     taps: TapRun,
-    /// Index into `sampled` of the lower disparity plane of each `(d, b, w)`; the upper plane is
-    /// one band further.
-    lo: Vec<u32>,
-    /// Weight of the upper plane, `[D, B, W]`.
-    frac: Vec<f32>,
+    /// Per `(d, b, w)`, `[D, B, W]`: the index into `sampled` of the lower disparity plane (the
+    /// upper one is a band further) and the weight of the upper one.
+    disparity: LerpRun,
     /// Bilinear samples of each disparity plane over the band, `[D + 2, B, W]`. The two last
     /// planes are zeros: plane `D` is the upper neighbour of plane `D - 1` (always with weight 0,
     /// as the coordinate is clamped to `D - 1`), and a NaN disparity coordinate reads `D, D + 1`.
@@ -113,12 +111,7 @@ fn warp_band<'a>(
     let plane = h * w;
     let band = rows.len() * w; // values per plane of the band
     let first = rows.start * w; // offset of the band in a plane
-    let BandScratch {
-        taps,
-        lo,
-        frac,
-        sampled,
-    } = scratch;
+    let BandScratch { taps, disparity, sampled } = scratch;
     taps.reset(h, w);
     for i in first..first + band {
         let (row, col) = (i / w, i % w);
@@ -129,8 +122,7 @@ fn warp_band<'a>(
             row as f32 + flow.dy_left[i],
         ));
     }
-    lo.resize(d * band, 0);
-    frac.resize(d * band, 0.0);
+    disparity.reset();
     let d_max = (d - 1) as f32;
     for di in 0..d {
         for k in 0..band {
@@ -138,12 +130,8 @@ fn warp_band<'a>(
             // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped.
             let right = i - col + col.saturating_sub(di);
             let pd = (di as f32 + flow.dx_left[i] - flow.dx_right[right]).clamp(0.0, d_max);
-            let j = di * band + k;
             let d0 = if pd.is_nan() { d } else { pd as usize }; // pd >= 0: truncation is floor
-            (lo[j], frac[j]) = (
-                band_index(d0, band, k),
-                if pd.is_nan() { 0.0 } else { pd - d0 as f32 },
-            );
+            disparity.push(band_index(d0, band, k), if pd.is_nan() { 0.0 } else { pd - d0 as f32 });
         }
     }
     sampled.resize((d + 2) * band, 0.0);
@@ -159,14 +147,7 @@ fn warp_band<'a>(
         }
         // Eq. 3 along disparity.
         for di in 0..d {
-            let j = di * band;
-            lerp_gathered(
-                sampled,
-                &lo[j..j + band],
-                band,
-                &frac[j..j + band],
-                out_band(ci, di),
-            );
+            disparity.lerp(di * band..(di + 1) * band, sampled, band, out_band(ci, di));
         }
     }
 }

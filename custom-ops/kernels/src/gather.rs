@@ -119,23 +119,44 @@ impl TapRun {
     }
 }
 
-/// `out[k] = a (1 - f) + b f` with `a = values[lo[k]]`, `b = values[lo[k] + upper]`,
-/// `f = frac[k]`: the linear interpolation between two gathered values (Eq. 3 along disparity).
-pub(crate) fn lerp_gathered(
-    values: &[f32],
-    lo: &[u32],
-    upper: usize,
-    frac: &[f32],
-    out: &mut [f32],
-) {
-    assert!(lo.len() == out.len() && frac.len() == out.len() && values.len() <= MAX_PLANE);
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present; the other preconditions are checked inside.
-        return unsafe { lerp_gathered_avx2(values, lo, upper, frac, out) };
+/// A run of linear interpolations between gathered values (Eq. 3 along disparity): entry `k` is
+/// `a (1 - f) + b f` with `a = values[lo[k]]`, `b = values[lo[k] + upper]`, `f = frac[k]`. The
+/// largest index is kept as entries are pushed, so every use checks its bounds in O(1).
+#[derive(Default)]
+pub(crate) struct LerpRun {
+    lo: Vec<u32>,
+    frac: Vec<f32>,
+    max_lo: usize,
+}
+
+impl LerpRun {
+    pub(crate) fn reset(&mut self) {
+        self.lo.clear();
+        self.frac.clear();
+        self.max_lo = 0;
     }
-    for ((o, &i), &f) in out.iter_mut().zip(lo).zip(frac) {
-        *o = lerp(values[i as usize], values[i as usize + upper], f);
+
+    pub(crate) fn push(&mut self, lo: u32, frac: f32) {
+        self.lo.push(lo);
+        self.frac.push(frac);
+        self.max_lo = self.max_lo.max(lo as usize);
+    }
+
+    /// Entries `range` of the run, interpolated between `values` and `values[upper..]`, into
+    /// `out` (as long as `range`).
+    pub(crate) fn lerp(&self, range: std::ops::Range<usize>, values: &[f32], upper: usize, out: &mut [f32]) {
+        let (lo, frac) = (&self.lo[range.clone()], &self.frac[range]);
+        assert!(out.len() == lo.len() && values.len() <= MAX_PLANE);
+        assert!(lo.is_empty() || self.max_lo + upper < values.len(), "LerpRun: index out of range");
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present; every index and index + upper is in `values` (checked
+            // above against the run's largest index), whose length fits i32.
+            return unsafe { lerp_avx2(values, lo, upper, frac, out) };
+        }
+        for ((o, &i), &f) in out.iter_mut().zip(lo).zip(frac) {
+            *o = lerp(values[i as usize], values[i as usize + upper], f);
+        }
     }
 }
 
@@ -146,20 +167,8 @@ fn lerp(a: f32, b: f32, f: f32) -> f32 {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn lerp_gathered_avx2(
-    values: &[f32],
-    lo: &[u32],
-    upper: usize,
-    frac: &[f32],
-    out: &mut [f32],
-) {
+unsafe fn lerp_avx2(values: &[f32], lo: &[u32], upper: usize, frac: &[f32], out: &mut [f32]) {
     use std::arch::x86_64::*;
-    // The bounds of every gather at once (a vectorised max: this is the innermost loop).
-    let max = lo.iter().copied().fold(0, u32::max) as usize;
-    assert!(
-        lo.is_empty() || max + upper < values.len(),
-        "lerp_gathered: index out of range"
-    );
     let n = out.len();
     let one = _mm256_set1_ps(1.0);
     let mut k = 0;
@@ -246,8 +255,10 @@ mod tests {
         }
         let lo: Vec<u32> = (0..29).map(|k| (k * 3 % 20) as u32).collect();
         let frac: Vec<f32> = (0..29).map(|k| k as f32 / 29.0).collect();
+        let mut run = LerpRun::default();
+        lo.iter().zip(&frac).for_each(|(&l, &f)| run.push(l, f));
         let mut mixed = vec![0.0; 29];
-        lerp_gathered(&plane, &lo, 7, &frac, &mut mixed);
+        run.lerp(0..29, &plane, 7, &mut mixed);
         for k in 0..29 {
             let want = lerp(plane[lo[k] as usize], plane[lo[k] as usize + 7], frac[k]);
             assert_eq!(mixed[k].to_bits(), want.to_bits(), "lerp {k}");
@@ -257,7 +268,9 @@ mod tests {
     #[test]
     #[should_panic(expected = "out of range")]
     fn lerp_refuses_indices_past_the_values() {
-        lerp_gathered(&[0.0; 4], &[2], 2, &[0.5], &mut [0.0]);
+        let mut run = LerpRun::default();
+        run.push(2, 0.5);
+        run.lerp(0..1, &[0.0; 4], 2, &mut [0.0]);
     }
 
     #[test]

@@ -112,6 +112,30 @@ fn check_inferred(
     Ok(())
 }
 
+/// The part of [`Operator`] every tes op has alike: its name, the domain's version, `$inputs`
+/// f32 inputs and one f32 output.
+macro_rules! tes_signature {
+    ($name:literal, $inputs:literal) => {
+        type Kernel<'attr> = BoxedKernel<'attr>;
+
+        fn name(&self) -> &str {
+            $name
+        }
+
+        fn versions(&self) -> RangeInclusive<u32> {
+            DOMAIN_VERSION
+        }
+
+        fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+            f32_inputs::<$inputs>()
+        }
+
+        fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+            f32_output()
+        }
+    };
+}
+
 fn set_output(ctx: &mut ShapeInferenceContext, shape: Shape, dimension_symbols: SymbolicDimensions) -> ort::Result<()> {
     ctx.set_output(0, &ValueType::Tensor { ty: TensorElementType::Float32, shape, dimension_symbols })
 }
@@ -120,23 +144,7 @@ fn set_output(ctx: &mut ShapeInferenceContext, shape: Shape, dimension_symbols: 
 pub struct SpatialWarp;
 
 impl Operator for SpatialWarp {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
-        "SpatialWarp"
-    }
-
-    fn versions(&self) -> RangeInclusive<u32> {
-        DOMAIN_VERSION
-    }
-
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        f32_inputs::<2>()
-    }
-
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        f32_output()
-    }
+    tes_signature!("SpatialWarp", 2);
 
     fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
         Ok(Box::new(|ctx: &ComputeContext| {
@@ -162,23 +170,7 @@ impl Operator for SpatialWarp {
 pub struct CostVolumeWarp;
 
 impl Operator for CostVolumeWarp {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
-        "CostVolumeWarp"
-    }
-
-    fn versions(&self) -> RangeInclusive<u32> {
-        DOMAIN_VERSION
-    }
-
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        f32_inputs::<2>()
-    }
-
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        f32_output()
-    }
+    tes_signature!("CostVolumeWarp", 2);
 
     fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
         Ok(Box::new(|ctx: &ComputeContext| {
@@ -203,23 +195,7 @@ impl Operator for CostVolumeWarp {
 pub struct Entropy;
 
 impl Operator for Entropy {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
-        "Entropy"
-    }
-
-    fn versions(&self) -> RangeInclusive<u32> {
-        DOMAIN_VERSION
-    }
-
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        f32_inputs::<1>()
-    }
-
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        f32_output()
-    }
+    tes_signature!("Entropy", 1);
 
     fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
         Ok(Box::new(|ctx: &ComputeContext| {
@@ -245,23 +221,7 @@ impl Operator for Entropy {
 pub struct EntropyFusion;
 
 impl Operator for EntropyFusion {
-    type Kernel<'attr> = BoxedKernel<'attr>;
-
-    fn name(&self) -> &str {
-        "EntropyFusion"
-    }
-
-    fn versions(&self) -> RangeInclusive<u32> {
-        DOMAIN_VERSION
-    }
-
-    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
-        f32_inputs::<3>()
-    }
-
-    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
-        f32_output()
-    }
+    tes_signature!("EntropyFusion", 3);
 
     fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
         Ok(Box::new(|ctx: &ComputeContext| {

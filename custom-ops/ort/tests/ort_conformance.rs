@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 use ort::environment::Environment;
 use ort::session::Session;
 use ort::value::Tensor;
-use testdata::{Array, assert_close, cases, crop, load};
+use testdata::{Array, OPS, arr, assert_close, cases, crop, load};
 
 fn ort_library() -> PathBuf {
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
@@ -55,17 +55,6 @@ fn run(session: &mut Session, inputs: &[(&str, &Array)], out_name: &str) -> ort:
     let (shape, data) = outputs[out_name].try_extract_tensor::<f32>()?;
     Ok(Array { shape: shape.iter().map(|&d| d as usize).collect(), data: data.to_vec() })
 }
-
-fn arr(shape: &[usize], data: Vec<f32>) -> Array {
-    Array { shape: shape.to_vec(), data }
-}
-
-const OPS: [(&str, &[&str]); 4] = [
-    ("spatial_warp", &["x", "flow"]),
-    ("cost_volume_warp", &["cost", "sf"]),
-    ("entropy", &["logits"]),
-    ("entropy_fusion", &["cost", "warped_cost", "w"]),
-];
 
 #[test]
 fn torch_vectors_through_ort() {

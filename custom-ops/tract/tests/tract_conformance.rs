@@ -4,7 +4,7 @@
 #[path = "../../testdata.rs"]
 mod testdata;
 
-use testdata::{Array, assert_close, cases, crop, load};
+use testdata::{Array, OPS, arr, assert_close, cases, crop, load};
 use tract_onnx::prelude::*;
 
 fn onnx() -> tract_onnx::Onnx {
@@ -28,17 +28,6 @@ fn run(model: &Arc<TypedRunnableModel>, inputs: &[&Array]) -> TractResult<TVec<A
         .map(|t| Ok(Array { shape: t.shape().to_vec(), data: t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec() }))
         .collect()
 }
-
-fn arr(shape: &[usize], data: Vec<f32>) -> Array {
-    Array { shape: shape.to_vec(), data }
-}
-
-const OPS: [(&str, &[&str]); 4] = [
-    ("spatial_warp", &["x", "flow"]),
-    ("cost_volume_warp", &["cost", "sf"]),
-    ("entropy", &["logits"]),
-    ("entropy_fusion", &["cost", "warped_cost", "w"]),
-];
 
 #[test]
 fn torch_vectors_through_tract() {
