@@ -1,6 +1,8 @@
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 
-use crate::gather::{LerpRun, TapRun, Taps, MAX_PLANE};
+use crate::gather::{store_fence, LerpRun, TapRun, MAX_PLANE};
 use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Cost-volume warping function `W_c` (paper Eq. 3) with the disparity flow of Eq. 2.
@@ -49,7 +51,7 @@ pub fn cost_volume_warp(
     let bands = h.div_ceil(BAND_ROWS);
     (0..n * bands)
         .into_par_iter()
-        .for_each_init(BandScratch::default, |scratch, task| {
+        .for_each(|task| SCRATCH.with_borrow_mut(|scratch| {
             let (ni, band) = (task / bands, task % bands);
             let plane = h * w;
             let volumes = &cost[ni * c * d * plane..][..c * d * plane];
@@ -70,8 +72,14 @@ pub fn cost_volume_warp(
                 }
             };
             warp_band(volumes, [d, h, w], rows.clone(), &flow, scratch, out_band);
-        });
+        }));
     Ok(())
+}
+
+thread_local! {
+    /// Each worker's band buffers, kept between calls (about 1 MB at the DSEC state shape):
+    /// allocated per task they were mapped and faulted in afresh on every call.
+    static SCRATCH: RefCell<BandScratch> = RefCell::default();
 }
 
 /// Rows per task: enough that the rows a band's bilinear taps read around it are mostly read
@@ -89,8 +97,9 @@ struct StereoFlow<'a> {
 struct BandScratch {
     /// Bilinear taps of each pixel of the band, `[B, W]`.
     taps: TapRun,
-    /// Per `(d, b, w)`, `[D, B, W]`: the index into `sampled` of the lower disparity plane (the
-    /// upper one is a band further) and the weight of the upper one.
+    /// Disparity coordinate `d + Δd` of each output of the band, `[D, B, W]` (Eq. 2).
+    coords: Vec<f32>,
+    /// Its interpolation between the planes of `sampled`.
     disparity: LerpRun,
     /// Bilinear samples of each disparity plane over the band, `[D + 2, B, W]`. The two last
     /// planes are zeros: plane `D` is the upper neighbour of plane `D - 1` (always with weight 0,
@@ -110,52 +119,43 @@ fn warp_band<'a>(
 ) {
     let plane = h * w;
     let band = rows.len() * w; // values per plane of the band
-    let first = rows.start * w; // offset of the band in a plane
-    let BandScratch { taps, disparity, sampled } = scratch;
-    taps.reset(h, w);
-    for i in first..first + band {
-        let (row, col) = (i / w, i % w);
-        taps.push(Taps::new(
-            h,
-            w,
-            col as f32 + flow.dx_left[i],
-            row as f32 + flow.dy_left[i],
-        ));
-    }
-    disparity.reset();
-    let d_max = (d - 1) as f32;
+    let BandScratch { taps, coords, disparity, sampled } = scratch;
+    taps.build(h, w, rows.clone(), flow.dx_left, flow.dy_left);
+    coords.clear();
     for di in 0..d {
-        for k in 0..band {
-            let (i, col) = (first + k, k % w);
-            // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped.
-            let right = i - col + col.saturating_sub(di);
-            let pd = (di as f32 + flow.dx_left[i] - flow.dx_right[right]).clamp(0.0, d_max);
-            let d0 = if pd.is_nan() { d } else { pd as usize }; // pd >= 0: truncation is floor
-            disparity.push(band_index(d0, band, k), if pd.is_nan() { 0.0 } else { pd - d0 as f32 });
+        for row in rows.clone() {
+            let left = &flow.dx_left[row * w..][..w];
+            let right = &flow.dx_right[row * w..][..w];
+            // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped to 0.
+            let clamped = di.min(w);
+            coords.extend(left[..clamped].iter().map(|&l| di as f32 + l - right[0]));
+            coords.extend(left[clamped..].iter().zip(right).map(|(&l, &r)| di as f32 + l - r));
         }
     }
+    // Outputs far larger than the caches go out with streaming stores (no read of each line
+    // before it is written: a third of the memory traffic); smaller ones stay in cache for the
+    // next operator.
+    let stream = volumes.len() * 4 >= STREAM_BYTES;
+    let phase = (out_band(0, 0).as_ptr() as usize / 4) % 16;
+    disparity.build(coords, d, band, phase);
     sampled.resize((d + 2) * band, 0.0);
     sampled[d * band..].fill(0.0);
     for (ci, volume) in volumes.chunks_exact(d * plane).enumerate() {
-        // Eq. 3 in space: every disparity plane sampled at the band's taps, plane by plane so
-        // that the reads stay on a few pages at a time (a volume is far larger than the TLB).
-        for (dst, p) in sampled
-            .chunks_exact_mut(band)
-            .zip(volume.chunks_exact(plane))
-        {
-            taps.sample(p, dst);
-        }
+        // Eq. 3 in space: every disparity plane sampled at the band's taps.
+        // SAFETY: `sampled` is this task's.
+        unsafe { taps.sample_planes(volume, DisjointOut::new(&mut sampled[..d * band]), 0, band) };
         // Eq. 3 along disparity.
         for di in 0..d {
-            disparity.lerp(di * band..(di + 1) * band, sampled, band, out_band(ci, di));
+            disparity.lerp(di, sampled, out_band(ci, di), stream);
         }
+    }
+    if stream {
+        store_fence();
     }
 }
 
-/// Index of value `k` of disparity plane `di` in a band buffer of `band` values per plane.
-fn band_index(di: usize, band: usize, k: usize) -> u32 {
-    (di * band + k) as u32 // < (D + 2) * B * W <= MAX_PLANE, checked on entry
-}
+/// Output size from which the warped volume is written with streaming stores.
+const STREAM_BYTES: usize = 64 << 20;
 
 #[cfg(test)]
 mod tests {

@@ -53,6 +53,18 @@ pub fn entropy(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32]) -> Res
 
 /// Entropy of pixels `start .. start + out.len()` of one `[D, H*W]` logit volume.
 fn entropy_block(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut [f32]) {
+    assert!(out.len() <= BLOCK && (d - 1) * plane + start + out.len() <= volume.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F is present; every plane's pixels `start .. start + len` are in
+        // `volume` (asserted above).
+        return unsafe { entropy_block_avx512(volume, d, plane, start, out) };
+    }
+    entropy_block_scalar(volume, d, plane, start, out);
+}
+
+/// The portable path, and the reference of the AVX-512 one (same operations, same bits).
+fn entropy_block_scalar(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut [f32]) {
     let len = out.len();
     let mut max = [f32::NEG_INFINITY; BLOCK];
     let mut s = [0.0f32; BLOCK];
@@ -81,25 +93,132 @@ fn entropy_block(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut
     }
 }
 
+/// [`entropy_block_scalar`] sixteen pixels at a time: the exponential is most of the work, and
+/// the compiler only vectorises the scalar loop for baseline SSE2 (four lanes). Fused
+/// multiply-adds shorten the exponential's dependency chain (what bounds this loop), so the bits
+/// differ from the scalar path's by rounding (~1e-7 relative).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn entropy_block_avx512(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let len = out.len();
+    let z_min = _mm512_set1_ps(Z_MIN);
+    // CHUNKS chunks of 16 pixels side by side: independent chains for the out-of-order core
+    // (each chunk's chain - max, then exp, then sums - is long against its work at small D).
+    for c in (0..len).step_by(16 * CHUNKS) {
+        let mask: [__mmask16; CHUNKS] = std::array::from_fn(|j| {
+            let lanes = len.saturating_sub(c + 16 * j).min(16);
+            if lanes == 16 { !0 } else { (1u16 << lanes) - 1 }
+        });
+        let at = |di: usize, j: usize| volume.as_ptr().wrapping_add(di * plane + start + c + 16 * j);
+        // SAFETY (whole block): the masked lanes are pixels `start + c ..` of each plane, in
+        // `volume` (the caller's contract); masked-off lanes are not read.
+        unsafe {
+            let mut m = [_mm512_set1_ps(f32::NEG_INFINITY); CHUNKS];
+            for di in 0..d {
+                for j in 0..CHUNKS {
+                    // max(v, m) keeps m when v is NaN, as f32::max does.
+                    m[j] = _mm512_max_ps(_mm512_maskz_loadu_ps(mask[j], at(di, j)), m[j]);
+                }
+            }
+            let (mut sv, mut tv) = ([_mm512_setzero_ps(); CHUNKS], [_mm512_setzero_ps(); CHUNKS]);
+            for di in 0..d {
+                for j in 0..CHUNKS {
+                    // This plane's line four chunks ahead: the max pass then reads from cache.
+                    // One line per plane (D pages) is more streams than the hardware prefetcher
+                    // follows; one chunk ahead measured too close (0.33 vs 0.28 ms at DSEC size).
+                    _mm_prefetch::<_MM_HINT_T0>(at(di, j).wrapping_add(64).cast());
+                    let z = _mm512_sub_ps(_mm512_maskz_loadu_ps(mask[j], at(di, j)), m[j]);
+                    // max(Z_MIN, z) is z when z is NaN: NaN stays NaN.
+                    let z = _mm512_max_ps(z_min, z);
+                    let e = exp_le0_avx512(z);
+                    sv[j] = _mm512_add_ps(sv[j], e);
+                    tv[j] = _mm512_fmadd_ps(z, e, tv[j]);
+                }
+            }
+            for j in 0..CHUNKS {
+                let e = _mm512_sub_ps(ln_avx512(sv[j]), _mm512_div_ps(tv[j], sv[j]));
+                _mm512_mask_storeu_ps(out.as_mut_ptr().wrapping_add(c + 16 * j), mask[j], e);
+            }
+        }
+    }
+}
+
+/// Chunks of 16 pixels computed side by side (2 measured ~10 % faster than 1 and than 4).
+const CHUNKS: usize = 2;
+
+/// Natural logarithm of sixteen positive finite lanes (Cephes' `logf`: `s = m 2^e` with `m` in
+/// `[√½, √2)`, then `ln(1+x) = x - x²/2 + x³ P(x)`), to about 1 ulp. NaN gives NaN.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn ln_avx512(s: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    // e = floor(log2(s √2)), so that m = s / 2^e is in [√½, √2).
+    let e = _mm512_getexp_ps(_mm512_mul_ps(s, c(std::f32::consts::SQRT_2)));
+    let x = _mm512_sub_ps(_mm512_scalef_ps(s, _mm512_sub_ps(_mm512_setzero_ps(), e)), c(1.0));
+    let mut p = c(LN_POLY[0]);
+    for &coef in &LN_POLY[1..] {
+        p = _mm512_fmadd_ps(p, x, c(coef));
+    }
+    let x2 = _mm512_mul_ps(x, x);
+    let y = _mm512_fmadd_ps(_mm512_mul_ps(p, x), x2, _mm512_fnmadd_ps(x2, c(0.5), x));
+    _mm512_fmadd_ps(e, c(std::f32::consts::LN_2), y)
+}
+
+/// Cephes' `logf` polynomial `P`, highest degree first (its published digits).
+#[allow(clippy::excessive_precision)]
+const LN_POLY: [f32; 9] = [
+    7.037_683_6e-2,
+    -1.151_461e-1,
+    1.167_699_9e-1,
+    -1.242_014_1e-1,
+    1.424_932_3e-1,
+    -1.666_805_8e-1,
+    2.000_071_4e-1,
+    -2.499_999_4e-1,
+    3.333_333_1e-1,
+];
+
+/// [`exp_le0`] on sixteen lanes, with fused multiply-adds and `scalef` for the `2^k`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn exp_le0_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let c = _mm512_set1_ps;
+    let round = c(ROUND);
+    let k = _mm512_sub_ps(_mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), round), round);
+    let r = _mm512_fnmadd_ps(k, c(LN2_LO), _mm512_fnmadd_ps(k, c(LN2_HI), x));
+    let mut p = c(EXP_POLY[0]);
+    for &coef in &EXP_POLY[1..] {
+        p = _mm512_fmadd_ps(p, r, c(coef));
+    }
+    let p = _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), c(1.0));
+    _mm512_scalef_ps(p, k)
+}
+
+/// Adding 1.5 * 2^23 rounds to an integer, which then sits in the low mantissa bits.
+const ROUND: f32 = 12_582_912.0;
+/// ln 2 in two parts (Cephes), so that `k ln 2` is exact enough for the reduction.
+#[allow(clippy::excessive_precision)]
+const LN2_HI: f32 = 0.693_359_375;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Cephes' `expf` polynomial, highest degree first (its published digits).
+#[allow(clippy::excessive_precision)]
+const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+
 /// `e^x` for `x` in `[-88, 0]` (or NaN, which gives NaN), to about 1 ulp: Cephes' `expf`
 /// range reduction and polynomial, written branch-free so the loop above vectorises.
 #[inline(always)]
 fn exp_le0(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // Adding 1.5 * 2^23 rounds to an integer, which then sits in the low mantissa bits.
-    const ROUND: f32 = 12_582_912.0;
-    const LN2_HI: f32 = 0.693_359_375;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let kr = x * LOG2E + ROUND;
+    let kr = x * std::f32::consts::LOG2_E + ROUND;
     let k = kr - ROUND;
     let ki = (kr.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
     let r = x - k * LN2_HI - k * LN2_LO;
-    let p = 1.987_569_1e-4_f32;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let mut p = EXP_POLY[0];
+    for &coef in &EXP_POLY[1..] {
+        p = p * r + coef;
+    }
     let p = p * r * r + r + 1.0;
     // k >= -127 here, so the biased exponent is in [0, 127]; 0 gives a scale of 0 (e^-88 ~ 0).
     let scale = f32::from_bits((ki.wrapping_add(127).clamp(0, 255) as u32) << 23);
@@ -135,6 +254,37 @@ mod tests {
     }
 
     #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn vector_exp_and_ln_are_accurate() {
+        if !std::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        use std::arch::x86_64::*;
+        let lanes = |f: &dyn Fn(__m512) -> __m512, x: [f32; 16]| {
+            let mut out = [0.0f32; 16];
+            // SAFETY: AVX-512F is present; `x` and `out` hold 16 values.
+            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), f(_mm512_loadu_ps(x.as_ptr()))) };
+            out
+        };
+        // SAFETY (both closures): AVX-512F is present.
+        let exp = |v| unsafe { exp_le0_avx512(v) };
+        let ln = |v| unsafe { ln_avx512(v) };
+        for i in 0..400 {
+            let x: [f32; 16] = std::array::from_fn(|j| -88.0 * ((i * 16 + j) as f32 / 6400.0));
+            for (x, e) in x.iter().zip(lanes(&exp, x)) {
+                let want = (*x as f64).exp();
+                assert!((e as f64 - want).abs() <= 4e-7 * want + 1e-38, "exp {x}: {e} vs {want}");
+            }
+            // s in [1, D] in the kernel; wider here.
+            let s: [f32; 16] = std::array::from_fn(|j| 1.0 + 0.37 * (i * 16 + j) as f32);
+            for (s, l) in s.iter().zip(lanes(&ln, s)) {
+                assert!((l as f64 - (*s as f64).ln()).abs() <= 3e-7 * (*s as f64).ln().max(1.0), "ln {s}: {l}");
+            }
+        }
+        assert!(lanes(&ln, [f32::NAN; 16])[0].is_nan() && lanes(&exp, [f32::NAN; 16])[0].is_nan());
+    }
+
+    #[test]
     fn matches_f64_reference() {
         // N=2, D=7, H=3, W=100 (W*H not a multiple of BLOCK).
         let (n, d, h, w) = (2, 7, 3, 100);
@@ -153,6 +303,33 @@ mod tests {
                 let want = reference(&col);
                 assert!((out[ni * h * w + p] as f64 - want).abs() < 2e-6, "{} vs {want}", out[ni * h * w + p]);
             }
+        }
+    }
+
+    #[test]
+    fn vector_and_scalar_paths_agree() {
+        // 300 pixels (a full 256 block, then 44: a 16-lane tail of 12), D = 9, with -inf, NaN,
+        // +inf and huge logits in a few columns.
+        let (d, plane) = (9, 300);
+        let mut seed = 5u64;
+        let mut logits: Vec<f32> = (0..d * plane)
+            .map(|_| {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 60.0
+            })
+            .collect();
+        for (k, v) in [f32::NEG_INFINITY, f32::NAN, f32::INFINITY, f32::MAX, -f32::MAX].into_iter().enumerate() {
+            logits[3 * plane + 7 * k + 1] = v;
+            logits[260 + k] = v;
+        }
+        let mut fast = vec![0.0; plane];
+        entropy(&logits, [1, 1, d, 1, plane], &mut fast).unwrap();
+        let mut slow = vec![0.0; plane];
+        for (b, o) in slow.chunks_mut(BLOCK).enumerate() {
+            entropy_block_scalar(&logits, d, plane, b * BLOCK, o);
+        }
+        for (k, (f, s)) in fast.iter().zip(&slow).enumerate() {
+            assert!((f - s).abs() <= 1e-6 || (f.is_nan() && s.is_nan()), "pixel {k}: {f} vs {s}");
         }
     }
 

@@ -1,12 +1,92 @@
 //! Bilinear taps and the gathers the two warps share (Eq. 1 and the spatial part of Eq. 3).
+//!
+//! A warp computes, for one band of rows, each pixel's bilinear taps ([`TapRun`]) or each
+//! output's interpolation along disparity ([`LerpRun`]) once, then applies them to many planes
+//! (every channel, and every disparity plane of a cost volume). Three paths, chosen at run
+//! time, give the same bits:
+//! * scalar;
+//! * AVX2: eight-lane gathers;
+//! * AVX-512: groups of up to 16 neighbouring entries (pixels of one image row for the taps).
+//!   Where the flow is smooth (a network's is), a group's values lie in a few rows of the plane
+//!   (or a few disparity planes), so the group reads those with contiguous loads and picks each
+//!   lane's value with a permute (or a masked blend) instead of gathering it: a gather costs a
+//!   load per element, and gathers were 70 % of a warp's time. Other groups (the top and
+//!   bottom image rows, NaN, flows that spread a group over more rows) gather.
+//!
+//! A neighbour outside the plane contributes exactly 0 on every path (masked, not read), so
+//! non-finite values in a plane reach only the samples that read them inside the plane.
+
+use std::ops::Range;
+
+use crate::DisjointOut;
+
+/// Entries per AVX-512 group (a [`TapRun`] group never spans two image rows).
+const LANES: usize = 16;
+
+/// Largest plane (`H * W`) the gathers index: their indices are 32-bit, as AVX2's are.
+pub(crate) const MAX_PLANE: usize = i32::MAX as usize;
+
+/// Which instructions build and apply a run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+enum Path {
+    #[default]
+    Scalar,
+    Avx2,
+    Avx512,
+}
+
+impl Path {
+    fn detect() -> Path {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                return Path::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                return Path::Avx2;
+            }
+        }
+        Path::Scalar
+    }
+
+    /// The paths this machine can run (for tests).
+    #[cfg(test)]
+    fn available() -> Vec<Path> {
+        let best = Path::detect();
+        [Path::Scalar, Path::Avx2, Path::Avx512].into_iter().filter(|&p| p as u8 <= best as u8).collect()
+    }
+}
+
+/// How one AVX-512 group of up to [`LANES`] consecutive entries reads its values: from a window
+/// of `rows` rows (plane rows of a [`TapRun`], disparity planes of a [`LerpRun`]) starting at
+/// `base`, or, with `rows == 0`, by gathering.
+#[derive(Clone, Copy, Debug, Default)]
+struct Group {
+    /// Index of the group's first entry in the run.
+    start: u32,
+    lanes: u8,
+    rows: u8,
+    base: u32,
+    /// Lanes whose first window row is row 1, row 2 (the others': row 0).
+    shifted: [u16; 2],
+    /// TapRun: per tap, the lanes whose neighbour is inside the plane (the others read 0).
+    inside: [u16; 4],
+}
+
+#[cfg(target_arch = "x86_64")]
+fn lane_mask(lanes: usize) -> u16 {
+    if lanes >= LANES { !0 } else { (1u16 << lanes) - 1 }
+}
 
 /// Bilinear taps of one sample point in an `h x w` plane: four in-plane indices and their
-/// weights. Integer coordinates are pixel centres; a neighbour outside the plane gets weight 0
-/// (and index 0, any valid index), so a gather needs no branch.
+/// weights. Integer coordinates are pixel centres; a neighbour outside the plane contributes
+/// exactly 0 (its bit in `inside` is clear; index and weight 0), whatever the plane holds.
 #[derive(Clone, Copy)]
-pub(crate) struct Taps {
+struct Taps {
     idx: [u32; 4],
     wt: [f32; 4],
+    /// Bit `j`: neighbour `j` is inside the plane.
+    inside: u8,
 }
 
 impl Taps {
@@ -14,10 +94,11 @@ impl Taps {
     /// coordinate fails the range test and gives all-zero weights, so the integer conversions
     /// only ever see values in `(-1, w)` / `(-1, h)`.
     #[inline(always)]
-    pub(crate) fn new(h: usize, w: usize, sx: f32, sy: f32) -> Taps {
+    fn new(h: usize, w: usize, sx: f32, sy: f32) -> Taps {
         let mut t = Taps {
             idx: [0; 4],
             wt: [0.0; 4],
+            inside: 0,
         };
         if !(sx > -1.0 && sx < w as f32 && sy > -1.0 && sy < h as f32) {
             return t;
@@ -35,59 +116,121 @@ impl Taps {
             if x >= 0 && (x as usize) < w && y >= 0 && (y as usize) < h {
                 t.idx[k] = (y as usize * w + x as usize) as u32; // < h * w <= MAX_PLANE
                 t.wt[k] = wt;
+                t.inside |= 1 << k;
             }
         }
         t
     }
 }
 
-/// Largest plane (`H * W`) the gathers index: their indices are 32-bit, as AVX2's are.
-pub(crate) const MAX_PLANE: usize = i32::MAX as usize;
-
-/// The taps of a run of pixels, as structure of arrays, so that eight are gathered at once.
+/// The bilinear taps of a band of rows, as structure of arrays.
 #[derive(Default)]
 pub(crate) struct TapRun {
     idx: [Vec<u32>; 4],
     wt: [Vec<f32>; 4],
-    /// `h * w` of the plane the taps index.
-    plane: usize,
+    /// Per entry, [`Taps::inside`].
+    inside: Vec<u8>,
+    /// Plane size `h x w` the taps index.
+    h: usize,
+    w: usize,
+    path: Path,
+    /// AVX-512 only: the groups, and per entry its lane's column in its group's window.
+    groups: Vec<Group>,
+    local: Vec<i32>,
 }
 
 impl TapRun {
-    /// Empties the run, for taps into an `h x w` plane.
-    pub(crate) fn reset(&mut self, h: usize, w: usize) {
-        self.idx.iter_mut().for_each(Vec::clear);
-        self.wt.iter_mut().for_each(Vec::clear);
-        self.plane = h * w;
+    /// The taps of every pixel `(row, col)` of `rows` in an `h x w` plane, sampling at
+    /// `(col + fx, row + fy)`; `fx`, `fy` are whole `h x w` flow planes.
+    pub(crate) fn build(&mut self, h: usize, w: usize, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
+        self.build_with(Path::detect(), h, w, rows, fx, fy);
     }
 
-    pub(crate) fn push(&mut self, t: Taps) {
+    fn build_with(&mut self, path: Path, h: usize, w: usize, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
+        assert!(fx.len() == h * w && fy.len() == h * w && rows.end <= h && h * w <= MAX_PLANE);
+        self.groups.clear();
+        (self.h, self.w, self.path) = (h, w, path);
+        #[cfg(target_arch = "x86_64")]
+        if path == Path::Avx512 {
+            // SAFETY: AVX-512F is present (`path` comes from `Path::detect`); the flow planes
+            // are `h x w` and `rows` within `h` (asserted).
+            return unsafe { self.build_avx512(rows, fx, fy) };
+        }
+        self.idx.iter_mut().for_each(Vec::clear);
+        self.wt.iter_mut().for_each(Vec::clear);
+        self.inside.clear();
+        for row in rows {
+            for col in 0..w {
+                let i = row * w + col;
+                self.push(Taps::new(h, w, col as f32 + fx[i], row as f32 + fy[i]));
+            }
+        }
+    }
+
+    fn push(&mut self, t: Taps) {
         for k in 0..4 {
             self.idx[k].push(t.idx[k]);
             self.wt[k].push(t.wt[k]);
         }
+        self.inside.push(t.inside);
+    }
+
+    fn len(&self) -> usize {
+        self.idx[0].len()
     }
 
     /// `out[k]` = the bilinear sample of `plane` at the run's taps `k` (`out` as long as the run).
-    pub(crate) fn sample(&self, plane: &[f32], out: &mut [f32]) {
-        assert!(
-            plane.len() == self.plane && self.plane <= MAX_PLANE && out.len() == self.idx[0].len()
-        );
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present; every index is below `self.plane` (`Taps::new`), which is
-            // the plane's length and fits i32 (checked above); `out` is as long as the run.
-            return unsafe { self.sample_avx2(plane, out) };
+    #[cfg(test)]
+    fn sample(&self, plane: &[f32], out: &mut [f32]) {
+        let len = out.len();
+        // SAFETY: `out` is borrowed exclusively for the call.
+        unsafe { self.sample_planes(plane, DisjointOut::new(out), 0, len) };
+    }
+
+    /// Samples each of the consecutive `h x w` planes of `planes` at the run's taps: plane `q`
+    /// into the run's length of values from `out` index `first + q * stride`. The AVX-512 path
+    /// loads a group's taps once per [`PLANE_BLOCK`] planes.
+    ///
+    /// # Safety
+    /// No other task reads or writes those values of `out` meanwhile (their bounds are checked).
+    pub(crate) unsafe fn sample_planes(&self, planes: &[f32], out: DisjointOut, first: usize, stride: usize) {
+        let plane = self.h * self.w;
+        assert!(plane > 0 && planes.len().is_multiple_of(plane));
+        let (count, len) = (planes.len() / plane, self.len());
+        let out = out.strided_ptr(first, stride, count, len);
+        match self.path {
+            // SAFETY: the path was detected on this machine; every index is below `h * w`,
+            // a plane's length, which fits i32; window groups were checked against it when
+            // built; the output runs are in bounds (strided_ptr) and this task's (the caller's
+            // contract).
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx512 => unsafe { self.sample_avx512(planes, count, out, stride) },
+            _ => {
+                for (q, p) in planes.chunks_exact(plane).enumerate() {
+                    // SAFETY: as above.
+                    let o = unsafe { std::slice::from_raw_parts_mut(out.add(q * stride), len) };
+                    match self.path {
+                        // SAFETY: AVX2 was detected on this machine; indices as above.
+                        #[cfg(target_arch = "x86_64")]
+                        Path::Avx2 => unsafe { self.sample_avx2(p, o) },
+                        _ => self.sample_scalar(p, o),
+                    }
+                }
+            }
         }
+    }
+
+    fn sample_scalar(&self, plane: &[f32], out: &mut [f32]) {
         for (k, o) in out.iter_mut().enumerate() {
             *o = self.sample_one(plane, k);
         }
     }
 
-    /// Same sums in the same order as the AVX2 lanes, so both give the same bits.
+    /// Same sums in the same order as the vector lanes, so all paths give the same bits.
     #[inline(always)]
     fn sample_one(&self, plane: &[f32], k: usize) -> f32 {
-        let v = |j: usize| plane[self.idx[j][k] as usize] * self.wt[j][k];
+        let inside = self.inside[k];
+        let v = |j: usize| if inside & (1 << j) != 0 { plane[self.idx[j][k] as usize] } else { 0.0 } * self.wt[j][k];
         v(0) + v(1) + v(2) + v(3)
     }
 
@@ -101,10 +244,13 @@ impl TapRun {
             // SAFETY (whole block): k + 8 <= n = every array's length; the gathered indices are
             // in the plane (the caller's contract).
             unsafe {
+                let inside = _mm256_cvtepu8_epi32(_mm_loadl_epi64(self.inside.as_ptr().add(k).cast()));
                 let tap = |j: usize| {
                     let i = _mm256_loadu_si256(self.idx[j].as_ptr().add(k).cast());
+                    let bit = _mm256_set1_epi32(1 << j);
+                    let m = _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(inside, bit), bit));
                     _mm256_mul_ps(
-                        _mm256_i32gather_ps::<4>(plane.as_ptr(), i),
+                        _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), plane.as_ptr(), i, m),
                         _mm256_loadu_ps(self.wt[j].as_ptr().add(k)),
                     )
                 };
@@ -117,45 +263,348 @@ impl TapRun {
             *o = self.sample_one(plane, k);
         }
     }
+
+    /// [`Taps::new`] for sixteen pixels of a row at a time, plus each group's window: the rows
+    /// `y0_min ..= y0_max + 1` and 32 columns from `x0_min`, when every tap of the group is
+    /// inside the plane, at most 4 rows, and the columns fit.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn build_avx512(&mut self, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
+        use std::arch::x86_64::*;
+        let (h, w) = (self.h, self.w);
+        let n = rows.len() * w;
+        // Every entry is written below: resizing only, a reused run's buffers are not refilled.
+        self.idx.iter_mut().for_each(|v| v.resize(n, 0));
+        self.wt.iter_mut().for_each(|v| v.resize(n, 0.0));
+        self.inside.resize(n, 0);
+        self.local.resize(n, 0);
+        let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let (one, minus_one) = (_mm512_set1_ps(1.0), _mm512_set1_ps(-1.0));
+        let (wf, hf) = (_mm512_set1_ps(w as f32), _mm512_set1_ps(h as f32));
+        let (wi, hi) = (_mm512_set1_epi32(w as i32), _mm512_set1_epi32(h as i32));
+        let (zero_i, one_i) = (_mm512_setzero_si512(), _mm512_set1_epi32(1));
+        for row in rows.clone() {
+            for c0 in (0..w).step_by(LANES) {
+                let lanes = (w - c0).min(LANES);
+                let lm = lane_mask(lanes);
+                let (i, k) = (row * w + c0, (row - rows.start) * w + c0);
+                // SAFETY (whole block): lanes `lm` of pixels `i ..` are in the flow planes and
+                // of entries `k ..` in the run's arrays (sized `n` above); masked-off lanes are
+                // neither read nor written.
+                unsafe {
+                    let col = _mm512_add_epi32(_mm512_set1_epi32(c0 as i32), iota);
+                    let sx = _mm512_add_ps(_mm512_cvtepi32_ps(col), _mm512_maskz_loadu_ps(lm, fx.as_ptr().add(i)));
+                    let sy = _mm512_add_ps(_mm512_set1_ps(row as f32), _mm512_maskz_loadu_ps(lm, fy.as_ptr().add(i)));
+                    // Taps::new's range test (NaN fails it); converting only those lanes.
+                    let inside = lm
+                        & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sx, minus_one)
+                        & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sx, wf)
+                        & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sy, minus_one)
+                        & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sy, hf);
+                    const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+                    let (x0f, y0f) = (_mm512_roundscale_ps::<FLOOR>(sx), _mm512_roundscale_ps::<FLOOR>(sy));
+                    let (tx, ty) = (_mm512_sub_ps(sx, x0f), _mm512_sub_ps(sy, y0f));
+                    let (x0, y0) = (_mm512_maskz_cvttps_epi32(inside, x0f), _mm512_maskz_cvttps_epi32(inside, y0f));
+                    let (x1, y1) = (_mm512_add_epi32(x0, one_i), _mm512_add_epi32(y0, one_i));
+                    // In range, x0 >= -1 and x0 < w, so only these bounds can fail.
+                    let (in_x0, in_x1) = (_mm512_cmpge_epi32_mask(x0, zero_i), _mm512_cmplt_epi32_mask(x1, wi));
+                    let (in_y0, in_y1) = (_mm512_cmpge_epi32_mask(y0, zero_i), _mm512_cmplt_epi32_mask(y1, hi));
+                    let at = [
+                        inside & in_y0 & in_x0,
+                        inside & in_y0 & in_x1,
+                        inside & in_y1 & in_x0,
+                        inside & in_y1 & in_x1,
+                    ];
+                    let (ux, uy) = (_mm512_sub_ps(one, tx), _mm512_sub_ps(one, ty));
+                    let wts = [_mm512_mul_ps(uy, ux), _mm512_mul_ps(uy, tx), _mm512_mul_ps(ty, ux), _mm512_mul_ps(ty, tx)];
+                    let i00 = _mm512_add_epi32(_mm512_mullo_epi32(y0, wi), x0);
+                    let i10 = _mm512_add_epi32(i00, wi);
+                    let idx = [i00, _mm512_add_epi32(i00, one_i), i10, _mm512_add_epi32(i10, one_i)];
+                    let mut bits = _mm512_setzero_si512();
+                    for j in 0..4 {
+                        _mm512_mask_storeu_epi32(self.idx[j].as_mut_ptr().add(k).cast(), lm, _mm512_maskz_mov_epi32(at[j], idx[j]));
+                        _mm512_mask_storeu_ps(self.wt[j].as_mut_ptr().add(k), lm, _mm512_maskz_mov_ps(at[j], wts[j]));
+                        bits = _mm512_mask_mov_epi32(bits, at[j], _mm512_or_si512(bits, _mm512_set1_epi32(1 << j)));
+                    }
+                    _mm512_mask_cvtepi32_storeu_epi8(self.inside.as_mut_ptr().add(k).cast(), lm, bits);
+                    let mut g = Group { start: k as u32, lanes: lanes as u8, inside: at, ..Group::default() };
+                    // A window needs every sample point in range and its rows y0, y0 + 1 in the
+                    // plane; columns x0 = -1 and x0 + 1 = w are read from the window (the next
+                    // or previous row, in bounds) and masked to 0 as outside taps.
+                    if inside == lm && in_y0 & in_y1 & lm == lm {
+                        let (xmin, xmax) = (_mm512_mask_reduce_min_epi32(lm, x0), _mm512_mask_reduce_max_epi32(lm, x0));
+                        let (ymin, ymax) = (_mm512_mask_reduce_min_epi32(lm, y0), _mm512_mask_reduce_max_epi32(lm, y0));
+                        let window_rows = (ymax - ymin + 2) as usize;
+                        let base = ymin as isize * w as isize + xmin as isize;
+                        // Columns x0 - xmin and x0 + 1 - xmin index the 32 loaded.
+                        if xmax - xmin < 31 && window_rows <= 4 && base >= 0 && base as usize + (window_rows - 1) * w + 32 <= h * w {
+                            let dy = _mm512_sub_epi32(y0, _mm512_set1_epi32(ymin));
+                            g.rows = window_rows as u8;
+                            g.base = base as u32; // >= 0, and < h * w <= MAX_PLANE
+                            g.shifted = [
+                                _mm512_mask_cmpeq_epi32_mask(lm, dy, one_i),
+                                _mm512_mask_cmpeq_epi32_mask(lm, dy, _mm512_set1_epi32(2)),
+                            ];
+                            let local = _mm512_sub_epi32(x0, _mm512_set1_epi32(xmin));
+                            _mm512_mask_storeu_epi32(self.local.as_mut_ptr().add(k), lm, local);
+                        }
+                    }
+                    self.groups.push(g);
+                }
+            }
+        }
+    }
+
+    /// `count` planes from `planes`, plane `q` into `out + q * stride`: four planes at a time
+    /// per group, so that a group's taps are loaded once per four planes while the reads stay
+    /// on a few pages (all planes per group measured slower at 32 and 48 planes).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sample_avx512(&self, planes: &[f32], count: usize, out: *mut f32, stride: usize) {
+        use std::arch::x86_64::*;
+        let (w, plane) = (self.w, self.h * self.w);
+        for block in (0..count).step_by(PLANE_BLOCK).map(|q| q..(q + PLANE_BLOCK).min(count)) {
+            for g in &self.groups {
+                let (k, lm) = (g.start as usize, lane_mask(g.lanes as usize));
+                // SAFETY (whole block): lanes `lm` of entries `k ..` are in the run's arrays and
+                // in each output run; gathered indices are in a plane; a window's rows were
+                // checked against a plane's length when the group was built.
+                unsafe {
+                    let wt: [__m512; 4] = std::array::from_fn(|j| _mm512_maskz_loadu_ps(lm, self.wt[j].as_ptr().add(k)));
+                    let sum = |v: [__m512; 4]| {
+                        let s = _mm512_add_ps(_mm512_mul_ps(v[0], wt[0]), _mm512_mul_ps(v[1], wt[1]));
+                        _mm512_add_ps(_mm512_add_ps(s, _mm512_mul_ps(v[2], wt[2])), _mm512_mul_ps(v[3], wt[3]))
+                    };
+                    if g.rows == 0 {
+                        let idx: [__m512i; 4] = std::array::from_fn(|j| _mm512_maskz_loadu_epi32(lm, self.idx[j].as_ptr().add(k).cast()));
+                        for q in block.clone() {
+                            let p = planes.as_ptr().add(q * plane);
+                            let v: [__m512; 4] = std::array::from_fn(|j| _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), g.inside[j], idx[j], p));
+                            _mm512_mask_storeu_ps(out.add(q * stride + k), lm, sum(v));
+                        }
+                        continue;
+                    }
+                    let p0 = _mm512_maskz_loadu_epi32(lm, self.local.as_ptr().add(k));
+                    let p1 = _mm512_add_epi32(p0, _mm512_set1_epi32(1));
+                    let border = g.inside.iter().any(|&m| m != lm);
+                    for q in block.clone() {
+                        let window = planes.as_ptr().add(q * plane + g.base as usize);
+                        // Row r of the window, its lanes' columns x0 and x0 + 1.
+                        let row = |r: usize| {
+                            let at = window.add(r * w);
+                            let (lo, hi) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
+                            (_mm512_permutex2var_ps(lo, p0, hi), _mm512_permutex2var_ps(lo, p1, hi))
+                        };
+                        let (a0, b0) = row(0);
+                        let (a1, b1) = row(1);
+                        let mut v = [a0, b0, a1, b1];
+                        // Lanes one (two) rows down take their taps from the next rows.
+                        let mut next = (a1, b1);
+                        for (r, &m) in (2..g.rows as usize).zip(&g.shifted) {
+                            let (a, b) = row(r);
+                            v[0] = _mm512_mask_mov_ps(v[0], m, next.0);
+                            v[1] = _mm512_mask_mov_ps(v[1], m, next.1);
+                            v[2] = _mm512_mask_mov_ps(v[2], m, a);
+                            v[3] = _mm512_mask_mov_ps(v[3], m, b);
+                            next = (a, b);
+                        }
+                        if border {
+                            // Taps outside the plane read 0, not the window's neighbouring row.
+                            v = std::array::from_fn(|j| _mm512_maskz_mov_ps(g.inside[j], v[j]));
+                        }
+                        _mm512_mask_storeu_ps(out.add(q * stride + k), lm, sum(v));
+                    }
+                }
+            }
+        }
+    }
 }
 
-/// A run of linear interpolations between gathered values (Eq. 3 along disparity): entry `k` is
-/// `a (1 - f) + b f` with `a = values[lo[k]]`, `b = values[lo[k] + upper]`, `f = frac[k]`. The
-/// largest index is kept as entries are pushed, so every use checks its bounds in O(1).
+/// Planes a group of taps is applied to before the next group (AVX-512 path).
+const PLANE_BLOCK: usize = 4;
+
+/// Orders the non-temporal stores of [`LerpRun::lerp`] before later stores (their data visible
+/// to the thread that reads it next); a no-op off x86-64.
+pub(crate) fn store_fence() {
+    // SAFETY: SSE is baseline on x86-64.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
+}
+
+/// Linear interpolations along an axis of `planes` planes of `band` values each (Eq. 3 along
+/// disparity): entry `(p, k)` has a coordinate `c`, clamped to `[0, planes - 1]` (border), and
+/// is `v(c0) (1 - f) + v(c0 + 1) f` with `c0 = floor(c)`, `f = c - c0`,
+/// `v(q) = values[q * band + k]`. A NaN coordinate reads plane `planes` with weight 0: the caller's values hold two
+/// zero planes after the last (plane `planes` is also the upper neighbour of the last plane).
 #[derive(Default)]
 pub(crate) struct LerpRun {
     lo: Vec<u32>,
     frac: Vec<f32>,
     max_lo: usize,
+    band: usize,
+    path: Path,
+    /// AVX-512 only: `groups_per_plane` groups per plane.
+    groups: Vec<Group>,
+    groups_per_plane: usize,
 }
 
 impl LerpRun {
-    pub(crate) fn reset(&mut self) {
+    /// The interpolations of `coords` (`[planes, band]`). `phase` is where, modulo 16 floats,
+    /// the outputs of [`lerp`](Self::lerp) will start in memory: the AVX-512 groups are cut so
+    /// that full groups are 64-byte aligned there, for streaming stores.
+    pub(crate) fn build(&mut self, coords: &[f32], planes: usize, band: usize, phase: usize) {
+        self.build_with(Path::detect(), coords, planes, band, phase);
+    }
+
+    fn build_with(&mut self, path: Path, coords: &[f32], planes: usize, band: usize, phase: usize) {
+        assert!(coords.len() == planes * band && band > 0 && planes > 0);
+        assert!((planes + 2).saturating_mul(band) <= MAX_PLANE);
+        self.groups.clear();
+        (self.band, self.path, self.max_lo) = (band, path, 0);
+        #[cfg(target_arch = "x86_64")]
+        if path == Path::Avx512 {
+            // Group `(start, lanes)` of a plane: a first short one up to the alignment, then 16s.
+            let first = (LANES - phase % LANES) % LANES;
+            let mut groups = Vec::new();
+            let mut k = 0;
+            while k < band {
+                let lanes = if k == 0 && first > 0 { first.min(band) } else { LANES.min(band - k) };
+                groups.push((k, lanes));
+                k += lanes;
+            }
+            self.groups_per_plane = groups.len();
+            // SAFETY: AVX-512F is present (`path` comes from `Path::detect`); coords holds
+            // `planes * band` values (asserted); the groups tile `0..band`.
+            return unsafe { self.build_avx512(coords, planes, &groups) };
+        }
         self.lo.clear();
         self.frac.clear();
-        self.max_lo = 0;
-    }
-
-    pub(crate) fn push(&mut self, lo: u32, frac: f32) {
-        self.lo.push(lo);
-        self.frac.push(frac);
-        self.max_lo = self.max_lo.max(lo as usize);
-    }
-
-    /// Entries `range` of the run, interpolated between `values` and `values[upper..]`, into
-    /// `out` (as long as `range`).
-    pub(crate) fn lerp(&self, range: std::ops::Range<usize>, values: &[f32], upper: usize, out: &mut [f32]) {
-        let (lo, frac) = (&self.lo[range.clone()], &self.frac[range]);
-        assert!(out.len() == lo.len() && values.len() <= MAX_PLANE);
-        assert!(lo.is_empty() || self.max_lo + upper < values.len(), "LerpRun: index out of range");
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present; every index and index + upper is in `values` (checked
-            // above against the run's largest index), whose length fits i32.
-            return unsafe { lerp_avx2(values, lo, upper, frac, out) };
+        let c_max = (planes - 1) as f32;
+        for (e, &c) in coords.iter().enumerate() {
+            let c = c.clamp(0.0, c_max);
+            // c >= 0: truncation is floor.
+            let (c0, f) = if c.is_nan() { (planes, 0.0) } else { (c as usize, c - (c as usize) as f32) };
+            let lo = c0 * band + e % band;
+            self.lo.push(lo as u32); // < (planes + 1) * band <= MAX_PLANE
+            self.frac.push(f);
+            self.max_lo = self.max_lo.max(lo);
         }
-        for ((o, &i), &f) in out.iter_mut().zip(lo).zip(frac) {
-            *o = lerp(values[i as usize], values[i as usize + upper], f);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn build_avx512(&mut self, coords: &[f32], planes: usize, groups: &[(usize, usize)]) {
+        use std::arch::x86_64::*;
+        let band = self.band;
+        let n = planes * band;
+        // Every entry is written below (the groups tile each plane).
+        self.lo.resize(n, 0);
+        self.frac.resize(n, 0.0);
+        let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        let (zero, c_max) = (_mm512_setzero_ps(), _mm512_set1_ps((planes - 1) as f32));
+        let (band_i, nan_plane) = (_mm512_set1_epi32(band as i32), _mm512_set1_epi32(planes as i32));
+        let mut max_lo = 0;
+        for p in 0..planes {
+            for &(k, lanes) in groups {
+                let lm = lane_mask(lanes);
+                let e = p * band + k;
+                // SAFETY (whole block): lanes `lm` of entries `e ..` are in `coords` and the
+                // run's arrays (sized `n` above); masked-off lanes are not touched.
+                unsafe {
+                    let c = _mm512_maskz_loadu_ps(lm, coords.as_ptr().add(e));
+                    // f32::clamp: max(0, c) and min(c_max, c) keep a NaN c.
+                    let c = _mm512_min_ps(c_max, _mm512_max_ps(zero, c));
+                    let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(c, c);
+                    let c0v = _mm512_mask_mov_epi32(_mm512_cvttps_epi32(c), nan, nan_plane);
+                    let f = _mm512_maskz_mov_ps(!nan, _mm512_sub_ps(c, _mm512_cvtepi32_ps(c0v)));
+                    let lo = _mm512_add_epi32(_mm512_mullo_epi32(c0v, band_i), _mm512_add_epi32(_mm512_set1_epi32(k as i32), iota));
+                    _mm512_mask_storeu_epi32(self.lo.as_mut_ptr().add(e).cast(), lm, lo);
+                    _mm512_mask_storeu_ps(self.frac.as_mut_ptr().add(e), lm, f);
+                    max_lo = max_lo.max(_mm512_mask_reduce_max_epi32(lm, lo) as usize);
+                    let (dmin, dmax) = (_mm512_mask_reduce_min_epi32(lm, c0v), _mm512_mask_reduce_max_epi32(lm, c0v));
+                    let mut g = Group { start: e as u32, lanes: lanes as u8, ..Group::default() };
+                    if dmax - dmin <= 2 {
+                        let dd = _mm512_sub_epi32(c0v, _mm512_set1_epi32(dmin));
+                        g.rows = (dmax - dmin + 2) as u8;
+                        g.base = (dmin as usize * band + k) as u32;
+                        g.shifted = [
+                            _mm512_mask_cmpeq_epi32_mask(lm, dd, _mm512_set1_epi32(1)),
+                            _mm512_mask_cmpeq_epi32_mask(lm, dd, _mm512_set1_epi32(2)),
+                        ];
+                    }
+                    self.groups.push(g);
+                }
+            }
+        }
+        self.max_lo = max_lo;
+    }
+
+    /// Plane `p` of the run (`band` entries) interpolated in `values`, into `out`. With
+    /// `stream`, the AVX-512 path writes full 64-byte-aligned groups with non-temporal stores
+    /// (for outputs far larger than the caches: a write then does not first read its line);
+    /// the caller then issues [`store_fence`] before the data is read elsewhere.
+    pub(crate) fn lerp(&self, p: usize, values: &[f32], out: &mut [f32], stream: bool) {
+        let band = self.band;
+        assert!(out.len() == band && (p + 1) * band <= self.lo.len() && values.len() <= MAX_PLANE);
+        assert!(self.max_lo + band < values.len(), "LerpRun: index out of range");
+        let range = p * band..(p + 1) * band;
+        match self.path {
+            // SAFETY: the path was detected on this machine; every entry's two values are in
+            // `values` (checked above against the run's largest index), whose length fits i32.
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx512 => unsafe { self.lerp_avx512(p, values, out, stream) },
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx2 => unsafe { lerp_avx2(values, &self.lo[range.clone()], band, &self.frac[range], out) },
+            _ => {
+                for ((o, &i), &f) in out.iter_mut().zip(&self.lo[range.clone()]).zip(&self.frac[range]) {
+                    *o = lerp(values[i as usize], values[i as usize + band], f);
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn lerp_avx512(&self, p: usize, values: &[f32], out: &mut [f32], stream: bool) {
+        use std::arch::x86_64::*;
+        let band = self.band;
+        let one = _mm512_set1_ps(1.0);
+        for g in &self.groups[p * self.groups_per_plane..][..self.groups_per_plane] {
+            let (e, lm) = (g.start as usize, lane_mask(g.lanes as usize));
+            // SAFETY (whole block): lanes `lm` of entries `e ..` are in the run and, less
+            // `p * band`, in `out`; the values read are those of the lanes' planes (window
+            // rows between their lowest and highest plane + 1), in `values` (the caller's check).
+            unsafe {
+                let f = _mm512_maskz_loadu_ps(lm, self.frac.as_ptr().add(e));
+                let (a, b) = if g.rows == 0 {
+                    let i = _mm512_maskz_loadu_epi32(lm, self.lo.as_ptr().add(e).cast());
+                    let z = _mm512_setzero_ps();
+                    (
+                        _mm512_mask_i32gather_ps::<4>(z, lm, i, values.as_ptr()),
+                        _mm512_mask_i32gather_ps::<4>(z, lm, i, values.as_ptr().add(band)),
+                    )
+                } else {
+                    let plane = |q: usize| _mm512_maskz_loadu_ps(lm, values.as_ptr().add(g.base as usize + q * band));
+                    let (mut a, mut b) = (plane(0), plane(1));
+                    let mut next = b;
+                    for (q, &m) in (2..g.rows as usize).zip(&g.shifted) {
+                        let v = plane(q);
+                        a = _mm512_mask_mov_ps(a, m, next);
+                        b = _mm512_mask_mov_ps(b, m, v);
+                        next = v;
+                    }
+                    (a, b)
+                };
+                let o = _mm512_add_ps(_mm512_mul_ps(a, _mm512_sub_ps(one, f)), _mm512_mul_ps(b, f));
+                let at = out.as_mut_ptr().add(e - p * band);
+                if stream && lm == !0 && at.align_offset(64) == 0 {
+                    _mm512_stream_ps(at, o);
+                } else {
+                    _mm512_mask_storeu_ps(at, lm, o);
+                }
+            }
         }
     }
 }
@@ -207,10 +656,11 @@ mod tests {
     use super::*;
 
     fn sample(p: &[f32], h: usize, w: usize, sx: f32, sy: f32) -> f32 {
+        // A 1-row plane of flows whose only pixel (0, 0) samples at (sx, sy).
         let mut run = TapRun::default();
-        run.reset(h, w);
-        run.push(Taps::new(h, w, sx, sy));
-        let mut out = [0.0];
+        let (fx, fy) = (vec![sx; h * w], vec![sy; h * w]);
+        run.build(h, w, 0..1, &fx, &fy);
+        let mut out = vec![0.0; w];
         run.sample(p, &mut out);
         out[0]
     }
@@ -233,60 +683,191 @@ mod tests {
         assert_eq!(sample(&p, 2, 2, -1e30, 1e30), 0.0);
     }
 
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f32 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (self.0 >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        }
+    }
+
+    /// Flow planes of one kind: smooth (mostly windows), smooth with rows spread 1 or 2 apart
+    /// within a group (3- and 4-row windows), random (mostly gathers), and non-finite spots.
+    fn flows(kind: usize, h: usize, w: usize, rng: &mut Lcg) -> (Vec<f32>, Vec<f32>) {
+        let n = h * w;
+        let mut fx: Vec<f32> = (0..n).map(|i| 0.8 * ((i % w) as f32 * 0.11).sin() + 0.2 * rng.next()).collect();
+        let mut fy: Vec<f32> = (0..n).map(|i| 0.7 * ((i / w) as f32 * 0.3 + (i % w) as f32 * 0.05).cos()).collect();
+        match kind {
+            1 => fy.iter_mut().enumerate().for_each(|(i, v)| *v += ((i % w) % 3) as f32 * 0.9),
+            2 => {
+                fx.iter_mut().for_each(|v| *v = 8.0 * rng.next());
+                fy.iter_mut().for_each(|v| *v = 8.0 * rng.next());
+            }
+            3 => {
+                for (i, v) in [f32::NAN, f32::INFINITY, -1e30, 1e30, f32::NEG_INFINITY].into_iter().enumerate() {
+                    fx[(i * 37) % n] = v;
+                    fy[(i * 53 + 5) % n] = v;
+                }
+            }
+            _ => {}
+        }
+        (fx, fy)
+    }
+
     #[test]
-    fn vector_and_scalar_paths_agree_bit_for_bit() {
-        // 29 taps: three 8-lane blocks and a scalar tail.
-        let (h, w) = (5, 7);
-        let plane: Vec<f32> = (0..h * w).map(|v| (v as f32 * 0.37).sin()).collect();
-        let mut run = TapRun::default();
-        run.reset(h, w);
-        for k in 0..29 {
-            run.push(Taps::new(
-                h,
-                w,
-                (k as f32 * 0.61) % 8.0 - 1.0,
-                (k as f32 * 0.29) % 6.0 - 0.5,
-            ));
+    fn every_path_gives_the_scalar_bits() {
+        let mut rng = Lcg(3);
+        let mut windows = [0usize; 5];
+        for (h, w) in [(1, 1), (3, 5), (9, 16), (10, 17), (12, 33), (11, 87)] {
+            let plane: Vec<f32> = (0..h * w).map(|_| rng.next()).collect();
+            for kind in 0..4 {
+                let (fx, fy) = flows(kind, h, w, &mut rng);
+                for rows in [0..h, h / 3..h.min(h / 3 + 4)] {
+                    let mut want = vec![0.0; rows.len() * w];
+                    let mut scalar = TapRun::default();
+                    scalar.build_with(Path::Scalar, h, w, rows.clone(), &fx, &fy);
+                    scalar.sample(&plane, &mut want);
+                    for path in Path::available() {
+                        let mut run = TapRun::default();
+                        run.build_with(path, h, w, rows.clone(), &fx, &fy);
+                        assert!(run.idx == scalar.idx && run.wt.iter().zip(&scalar.wt).all(|(a, b)| a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits())), "{path:?} taps {h}x{w} kind {kind}");
+                        let mut got = vec![f32::NAN; want.len()];
+                        run.sample(&plane, &mut got);
+                        for (k, (g, s)) in got.iter().zip(&want).enumerate() {
+                            assert_eq!(g.to_bits(), s.to_bits(), "{path:?} {h}x{w} kind {kind} entry {k}");
+                        }
+                        // Three planes at once (the plane, its negation, zeros), into runs 5
+                        // values further apart than their length.
+                        let planes: Vec<f32> = plane.iter().chain(&plane.iter().map(|v| -v).collect::<Vec<_>>()).chain(&vec![0.0; h * w]).copied().collect();
+                        let stride = want.len() + 5;
+                        let mut many = vec![f32::NAN; 3 * stride];
+                        // SAFETY: `many` is borrowed exclusively for the call.
+                        unsafe { run.sample_planes(&planes, DisjointOut::new(&mut many), 0, stride) };
+                        for (k, s) in want.iter().enumerate() {
+                            assert_eq!(many[k].to_bits(), s.to_bits());
+                            assert_eq!(many[stride + k], -s);
+                            assert_eq!(many[2 * stride + k], 0.0);
+                        }
+                        assert!(many[want.len()..stride].iter().all(|v| v.is_nan()), "wrote between the runs");
+                        run.groups.iter().for_each(|g| windows[g.rows as usize] += 1);
+                    }
+                }
+            }
         }
-        let mut out = vec![0.0; 29];
-        run.sample(&plane, &mut out);
-        for (k, &o) in out.iter().enumerate() {
-            assert_eq!(o.to_bits(), run.sample_one(&plane, k).to_bits(), "tap {k}");
+        // The AVX-512 runs above used windows of every size, and gathers.
+        if Path::detect() == Path::Avx512 {
+            assert!(windows.iter().enumerate().all(|(r, &n)| r == 1 || n > 0), "{windows:?}");
         }
-        let lo: Vec<u32> = (0..29).map(|k| (k * 3 % 20) as u32).collect();
-        let frac: Vec<f32> = (0..29).map(|k| k as f32 / 29.0).collect();
-        let mut run = LerpRun::default();
-        lo.iter().zip(&frac).for_each(|(&l, &f)| run.push(l, f));
-        let mut mixed = vec![0.0; 29];
-        run.lerp(0..29, &plane, 7, &mut mixed);
-        for k in 0..29 {
-            let want = lerp(plane[lo[k] as usize], plane[lo[k] as usize + 7], frac[k]);
-            assert_eq!(mixed[k].to_bits(), want.to_bits(), "lerp {k}");
+    }
+
+    #[test]
+    fn outside_neighbours_read_zero_whatever_the_plane_holds() {
+        // Non-finite values on the border: a sample half a pixel outside reads its inside
+        // neighbours only, so its output is finite iff they are; every path agrees.
+        let (h, w) = (6, 37);
+        let mut plane: Vec<f32> = (0..h * w).map(|v| (v % 7) as f32).collect();
+        plane[0] = f32::NAN; // (0, 0)
+        plane[w - 1] = f32::INFINITY; // (0, w - 1)
+        plane[(h - 1) * w] = f32::NEG_INFINITY; // (h - 1, 0)
+        // Left half of each row samples half a pixel left, the right half half a pixel right.
+        let fx: Vec<f32> = (0..h * w).map(|i| if i % w < w / 2 { -0.5 } else { 0.5 }).collect();
+        let fy = vec![0.25; h * w];
+        let mut scalar = TapRun::default();
+        scalar.build_with(Path::Scalar, h, w, 0..h, &fx, &fy);
+        let mut want = vec![0.0; h * w];
+        scalar.sample(&plane, &mut want);
+        for (i, &v) in want.iter().enumerate() {
+            let (row, col) = (i / w, i % w);
+            let reads = |r: usize, c: usize| row.abs_diff(r) <= 1 && r >= row && (col == c || (col.abs_diff(c) == 1 && (c < col) == (col < w / 2)));
+            let poisoned = reads(0, 0) || reads(0, w - 1) || reads(h - 1, 0);
+            assert_eq!(v.is_finite(), !poisoned, "pixel ({row}, {col}) = {v}");
+        }
+        let mut border_windows = 0;
+        for path in Path::available() {
+            let mut run = TapRun::default();
+            run.build_with(path, h, w, 0..h, &fx, &fy);
+            let mut got = vec![0.0; h * w];
+            run.sample(&plane, &mut got);
+            for (k, (g, s)) in got.iter().zip(&want).enumerate() {
+                assert!(g.to_bits() == s.to_bits() || (g.is_nan() && s.is_nan()), "{path:?} entry {k}: {g} vs {s}");
+            }
+            border_windows += run.groups.iter().filter(|g| g.rows > 0 && g.inside.iter().any(|&m| m != lane_mask(g.lanes as usize))).count();
+        }
+        if Path::detect() == Path::Avx512 {
+            assert!(border_windows > 0, "no border group was read through a window");
+        }
+    }
+
+    #[test]
+    fn every_path_interpolates_alike() {
+        let mut rng = Lcg(9);
+        let mut windows = [0usize; 5];
+        for (planes, rows, w) in [(1, 1, 1), (3, 2, 5), (12, 3, 17), (7, 2, 40)] {
+            let band = rows * w;
+            let values: Vec<f32> = (0..(planes + 2) * band).map(|v| if v < planes * band { rng.next() } else { 0.0 }).collect();
+            for kind in 0..3 {
+                let coords: Vec<f32> = (0..planes * band)
+                    .map(|e| {
+                        let (p, k) = (e / band, e % band);
+                        match kind {
+                            0 => p as f32 + 0.6 * (k as f32 * 0.2).sin(),
+                            1 => p as f32 + (k % 3) as f32 * 0.9 - 0.1,
+                            _ => [f32::NAN, 1e30, -1e30, f32::INFINITY, 20.0 * rng.next()][k % 5],
+                        }
+                    })
+                    .collect();
+                let mut scalar = LerpRun::default();
+                scalar.build_with(Path::Scalar, &coords, planes, band, 0);
+                // Outputs at every alignment (`phase` as built, `at` as used), streamed or not.
+                let mut buf = vec![f32::NAN; band + 32];
+                let aligned = buf.as_ptr().align_offset(64);
+                for (path, phase, at, stream) in Path::available().into_iter().flat_map(|path| {
+                    [(0, 0, false), (0, 0, true), (5, 5, true), (13, 13, true), (3, 7, true), (w % 16, 0, false)]
+                        .map(|(phase, at, stream)| (path, phase, at, stream))
+                }) {
+                    let mut run = LerpRun::default();
+                    run.build_with(path, &coords, planes, band, phase);
+                    for p in 0..planes {
+                        let mut want = vec![0.0; band];
+                        scalar.lerp(p, &values, &mut want, false);
+                        let start = aligned + (16 - at) % 16;
+                        let got = &mut buf[start..start + band];
+                        got.fill(f32::NAN);
+                        run.lerp(p, &values, got, stream);
+                        store_fence();
+                        for k in 0..band {
+                            assert_eq!(got[k].to_bits(), want[k].to_bits(), "{path:?} plane {p} entry {k} kind {kind}");
+                            // And the definition, by hand.
+                            let c = coords[p * band + k].clamp(0.0, (planes - 1) as f32);
+                            let def = if c.is_nan() {
+                                0.0
+                            } else {
+                                let (c0, f) = (c.floor() as usize, c - c.floor());
+                                lerp(values[c0 * band + k], values[(c0 + 1) * band + k], f)
+                            };
+                            assert_eq!(want[k].to_bits(), def.to_bits(), "definition, plane {p} entry {k}");
+                        }
+                    }
+                    run.groups.iter().for_each(|g| windows[g.rows as usize] += 1);
+                }
+            }
+        }
+        if Path::detect() == Path::Avx512 {
+            assert!(windows.iter().enumerate().all(|(r, &n)| r == 1 || n > 0), "{windows:?}");
         }
     }
 
     #[test]
     #[should_panic(expected = "out of range")]
-    fn lerp_refuses_indices_past_the_values() {
+    fn lerp_refuses_values_too_short() {
         let mut run = LerpRun::default();
-        run.push(2, 0.5);
-        run.lerp(0..1, &[0.0; 4], 2, &mut [0.0]);
+        run.build(&[1.5, 0.0], 2, 1, 0);
+        run.lerp(0, &[0.0; 2], &mut [0.0], false);
     }
 
     #[test]
     fn floor_matches_std() {
-        for v in [
-            -0.999f32,
-            -0.5,
-            -1e-9,
-            0.0,
-            1e-9,
-            0.5,
-            1.0,
-            1.5,
-            86.999,
-            1e6 + 0.5,
-        ] {
+        for v in [-0.999f32, -0.5, -1e-9, 0.0, 1e-9, 0.5, 1.0, 1.5, 86.999, 1e6 + 0.5] {
             assert_eq!(floor(v), v.floor() as isize, "{v}");
         }
     }

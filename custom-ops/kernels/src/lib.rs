@@ -13,9 +13,11 @@
 //!
 //! Every kernel takes plain row-major `f32` slices plus the shape of its first input, checks
 //! every length against that shape ([`KernelError`] on a mismatch, never a panic), and writes
-//! into a caller-provided output buffer: nothing is allocated per element (the warps keep a
-//! few row buffers per worker task). Work is split over planes or bands of rows with rayon (the
-//! global pool, or whatever pool the caller installs).
+//! into a caller-provided output buffer: nothing is allocated per element (the warps keep
+//! their band buffers per worker thread, reused between calls: about 1 MB per thread for a
+//! DSEC-size CostVolumeWarp). Work is split over planes or bands of rows with rayon (the global
+//! pool, or whatever pool the caller installs). The inner loops have AVX-512 and AVX2 versions,
+//! chosen at run time, and a portable one; the warps' versions give the same bits (`gather`).
 //!
 //! The runtimes' adapters see shapes of any rank; the functions in [`shapes`] validate those
 //! and give the output shape, so that ONNX Runtime, tract and Python onnxruntime refuse the same
@@ -29,6 +31,9 @@
 //! * In [`cost_volume_warp`] the disparity coordinate is clamped to `[0, D-1]` (border), so a
 //!   huge disparity flow reads the first or last disparity plane; a NaN disparity coordinate
 //!   gives 0.
+//! * A neighbour outside the image contributes exactly 0 in both warps, even where the input
+//!   holds NaN or infinity (as `grid_sample`'s zeros padding): only the values a sample reads
+//!   inside the image can make it non-finite.
 //! * [`entropy`] is finite for any finite logits (log-softmax with the maximum subtracted);
 //!   a NaN or infinite logit in a pixel's column makes that pixel's entropy NaN.
 //! * [`entropy_fusion`] is plain IEEE arithmetic: NaN or infinity in an input propagates.
@@ -96,6 +101,17 @@ impl DisjointOut {
             ptr: out.as_mut_ptr(),
             len: out.len(),
         }
+    }
+
+    /// The first of `count` runs of `len` values, `stride` apart from `start`, all checked to
+    /// be in the buffer; for writing through the same contract as [`slice`](Self::slice).
+    pub(crate) fn strided_ptr(self, start: usize, stride: usize, count: usize, len: usize) -> *mut f32 {
+        let end = match count.checked_sub(1) {
+            None => Some(0),
+            Some(last) => last.checked_mul(stride).and_then(|v| v.checked_add(start)).and_then(|v| v.checked_add(len)),
+        };
+        assert!(end.is_some_and(|end| end <= self.len), "DisjointOut: runs out of range");
+        self.ptr.wrapping_add(start)
     }
 
     /// The `len` values from `start`.

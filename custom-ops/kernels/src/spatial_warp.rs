@@ -1,6 +1,8 @@
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 
-use crate::gather::{TapRun, Taps, MAX_PLANE};
+use crate::gather::{TapRun, MAX_PLANE};
 use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Rows per task.
@@ -50,24 +52,23 @@ pub fn spatial_warp(
     let out = DisjointOut::new(out);
     (0..n * bands)
         .into_par_iter()
-        .for_each_init(TapRun::default, |taps, task| {
+        .for_each(|task| TAPS.with_borrow_mut(|taps| {
             let (ni, band) = (task / bands, task % bands);
             let x_n = &x[ni * c * plane..][..c * plane];
             let (fx, fy) = flow[ni * 2 * plane..][..2 * plane].split_at(plane);
-            let first = band * BAND_ROWS * w;
-            let len = (BAND_ROWS * w).min(plane - first);
-            taps.reset(h, w);
-            for i in first..first + len {
-                let (row, col) = (i / w, i % w);
-                taps.push(Taps::new(h, w, col as f32 + fx[i], row as f32 + fy[i]));
-            }
-            for (ci, x_plane) in x_n.chunks_exact(plane).enumerate() {
-                // SAFETY: this band of sample `ni` is this task's and no other's.
-                let dst = unsafe { out.slice((ni * c + ci) * plane + first, len) };
-                taps.sample(x_plane, dst);
-            }
-        });
+            let rows = band * BAND_ROWS..((band + 1) * BAND_ROWS).min(h);
+            let first = rows.start * w;
+            taps.build(h, w, rows, fx, fy);
+            // SAFETY: this band of every channel of sample `ni` is this task's and no other's.
+            unsafe { taps.sample_planes(x_n, out, ni * c * plane + first, plane) };
+        }));
     Ok(())
+}
+
+thread_local! {
+    /// Each worker's taps buffers, kept between calls (a few tens of kB): allocating them per
+    /// task was a tenth of a small warp's time.
+    static TAPS: RefCell<TapRun> = RefCell::default();
 }
 
 #[cfg(test)]

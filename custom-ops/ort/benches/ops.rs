@@ -1,6 +1,7 @@
 //! Benchmark of the four tes kernels at the MVSEC and DSEC state shapes, against the machine's
 //! memory bandwidth (a copy loop, measured in the same run) and against the same operator lowered
 //! to standard ONNX ops (`--ops standard`, `export/tes_export/ops.py`) run in ONNX Runtime.
+//! The warps run twice: on smooth flows like the network's and on random ones (worst case).
 //!
 //! ```text
 //! python -m tes_export.op_vectors --out target/op-bench --bench     # the graphs (once)
@@ -33,21 +34,33 @@ fn median(mut f: impl FnMut(), budget: Duration, min_runs: usize) -> Duration {
     times[times.len() / 2]
 }
 
-/// Bytes per second of a parallel `copy_from_slice` over 256 MiB (read + write counted).
-fn copy_bandwidth() -> f64 {
-    let n = 64 << 20; // f32 elements: 256 MiB per buffer, far beyond any cache
-    let src: Vec<f32> = (0..n).map(|i| i as f32).collect();
-    let mut dst = vec![0.0f32; n];
-    let chunk = n / (4 * rayon::current_num_threads());
-    let t = median(
-        || {
-            dst.par_chunks_mut(chunk).zip(src.par_chunks(chunk)).for_each(|(d, s)| d.copy_from_slice(s));
-            std::hint::black_box(&dst);
-        },
-        Duration::from_secs(2),
-        5,
-    );
-    (2 * n * 4) as f64 / t.as_secs_f64()
+/// A parallel `copy_from_slice` over 256 MiB, far beyond any cache: the machine's memory
+/// bandwidth, measured right before each kernel (the VM's bandwidth drifts within a run).
+struct CopyLoop {
+    src: Vec<f32>,
+    dst: Vec<f32>,
+}
+
+impl CopyLoop {
+    fn new() -> CopyLoop {
+        let n = 64 << 20; // f32 elements: 256 MiB per buffer
+        CopyLoop { src: (0..n).map(|i| i as f32).collect(), dst: vec![0.0f32; n] }
+    }
+
+    /// Bytes per second, read + write counted.
+    fn bandwidth(&mut self) -> f64 {
+        let n = self.src.len();
+        let chunk = n / (4 * rayon::current_num_threads());
+        let t = median(
+            || {
+                self.dst.par_chunks_mut(chunk).zip(self.src.par_chunks(chunk)).for_each(|(d, s)| d.copy_from_slice(s));
+                std::hint::black_box(&self.dst);
+            },
+            Duration::from_millis(600),
+            5,
+        );
+        (2 * n * 4) as f64 / t.as_secs_f64()
+    }
 }
 
 struct Lcg(u64);
@@ -59,8 +72,30 @@ impl Lcg {
     }
 }
 
-/// Inputs like the network's: features/costs ~ [-1, 1], flows ~ [-3, 3] px, weights in [0, 1].
-fn input_data(name: &str, len: usize, rng: &mut Lcg) -> Vec<f32> {
+/// How the warps' flows are made up.
+#[derive(Clone, Copy, PartialEq)]
+enum Flow {
+    /// Like the network's stereoscopic flow: smooth, within about ±1.5 px of this grid (the
+    /// shipped model's flows on its golden clip are within [-0.5, 0.9] at 1/4 resolution),
+    /// crossing integers all over, so that the taps' rows and columns vary inside a group.
+    Smooth,
+    /// Independent per pixel, uniform in [-3, 3] px: the worst case (every read a gather).
+    Random,
+}
+
+/// Inputs like the network's: features/costs ~ [-1, 1], logits ~ [-5, 5], weights in [0, 1],
+/// flows `[N, k, H, W]` (shape `shape`) as `flow` says.
+fn input_data(name: &str, shape: &[usize], flow: Flow, rng: &mut Lcg) -> Vec<f32> {
+    let len = shape.iter().product();
+    if matches!(name, "flow" | "sf") && flow == Flow::Smooth {
+        let (h, w) = (shape[2], shape[3]);
+        return (0..len)
+            .map(|i| {
+                let (k, y, x) = ((i / (h * w)) as f32, ((i / w) % h) as f32, (i % w) as f32);
+                0.9 * (0.07 * x + 0.05 * y + k).sin() + 0.5 * (0.11 * y - 0.03 * x + 2.0 * k).cos() + 0.1 * (rng.next() - 0.5)
+            })
+            .collect();
+    }
     let scale = match name {
         "flow" | "sf" => 6.0,
         "logits" => 10.0,
@@ -112,11 +147,11 @@ fn main() {
     );
     let env: Environment = ort::init_from(&lib).expect("ONNX Runtime library (ORT_DYLIB_PATH)").build().expect("environment");
     let threads = rayon::current_num_threads();
-    let bw = copy_bandwidth();
+    let mut copy = CopyLoop::new();
     println!("threads: {threads} (rayon and ORT intra-op)");
-    println!("memory bandwidth (parallel copy, 256 MiB, read+write): {:.2} GB/s\n", bw / 1e9);
-    println!("| config | op | shape | MB moved | kernel ms | kernel GB/s | % of copy | ORT tes-node ms | ORT standard ms | standard / kernel |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("copy GB/s: a parallel copy of 256 MiB (read + write), measured right before the kernel\n");
+    println!("| config | op | flow | shape | MB moved | kernel ms | kernel GB/s | copy GB/s | % of copy | ORT tes-node ms | ORT standard ms | standard / kernel |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rng = Lcg(1);
     let only = std::env::var("TES_BENCH_OPS").ok();
     for config in CONFIGS {
@@ -142,12 +177,17 @@ fn main() {
                 .commit_from_file(graphs.join(format!("{config}_{op}_tes.onnx")))
                 .unwrap();
             let names: Vec<String> = standard.inputs().iter().map(|i| i.name().to_string()).collect();
+            let warp = op.ends_with("warp");
+            for flow in [Flow::Smooth, Flow::Random] {
+            if !warp && flow == Flow::Random {
+                continue;
+            }
             let inputs: Vec<(Vec<usize>, Vec<f32>)> = standard
                 .inputs()
                 .iter()
                 .map(|i| {
                     let shape = shape_of(i.dtype());
-                    let data = input_data(i.name(), shape.iter().product(), &mut rng);
+                    let data = input_data(i.name(), &shape, flow, &mut rng);
                     (shape, data)
                 })
                 .collect();
@@ -157,6 +197,7 @@ fn main() {
             };
             let mut out = vec![0.0f32; out_len];
             let budget = Duration::from_secs(2);
+            let bw = copy.bandwidth();
             let t_kernel = median(|| run_kernel(op, &inputs, &mut out), budget, 5);
             let t_tes = median(|| drop(std::hint::black_box(ort_run(&mut tes, &names, &inputs))), budget, 3);
             let t_std = median(|| drop(std::hint::black_box(ort_run(&mut standard, &names, &inputs))), budget, 3);
@@ -167,16 +208,23 @@ fn main() {
             let bytes = (inputs.iter().map(|(_, d)| d.len()).sum::<usize>() + out_len) * 4;
             let gbs = bytes as f64 / t_kernel.as_secs_f64();
             println!(
-                "| {config} | {op} | {:?} | {:.1} | {:.3} | {:.2} | {:.0} % | {:.3} | {:.3} | {:.1}x |",
+                "| {config} | {op} | {} | {:?} | {:.1} | {:.3} | {:.2} | {:.2} | {:.0} % | {:.3} | {:.3} | {:.1}x |",
+                match (warp, flow) {
+                    (false, _) => "-",
+                    (true, Flow::Smooth) => "smooth",
+                    (true, Flow::Random) => "random",
+                },
                 inputs[0].0,
                 bytes as f64 / 1e6,
                 t_kernel.as_secs_f64() * 1e3,
                 gbs / 1e9,
+                bw / 1e9,
                 100.0 * gbs / bw,
                 t_tes.as_secs_f64() * 1e3,
                 t_std.as_secs_f64() * 1e3,
                 t_std.as_secs_f64() / t_kernel.as_secs_f64()
             );
+            }
         }
     }
 }
