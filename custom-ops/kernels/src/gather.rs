@@ -436,8 +436,9 @@ pub(crate) fn store_fence() {
 /// Linear interpolations along an axis of `planes` planes of `band` values each (Eq. 3 along
 /// disparity): entry `(p, k)` has a coordinate `c`, clamped to `[0, planes - 1]` (border), and
 /// is `v(c0) (1 - f) + v(c0 + 1) f` with `c0 = floor(c)`, `f = c - c0`,
-/// `v(q) = values[q * band + k]`. A NaN coordinate reads plane `planes` with weight 0: the caller's values hold two
-/// zero planes after the last (plane `planes` is also the upper neighbour of the last plane).
+/// `v(q) = values[q * band + k]`. A NaN coordinate reads plane `planes` with weight 0: the
+/// caller's values hold two zero planes after the last (plane `planes` is also the upper
+/// neighbour of the last plane).
 #[derive(Default)]
 pub(crate) struct LerpRun {
     lo: Vec<u32>,
