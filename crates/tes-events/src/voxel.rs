@@ -67,6 +67,8 @@ pub struct VoxelGridder {
     /// Per chunk of `CHUNK` cells of each plane (the last one of a plane may be shorter): does
     /// it hold a non-zero cell. Written for every plane by each window's flushes.
     nonzero_chunks: Vec<bool>,
+    /// Use the AVX-512 batches (detected in `new`; tests turn them off to check both paths).
+    batches: bool,
 }
 
 /// Cells per chunk in the normalisation's zero test.
@@ -92,7 +94,11 @@ impl VoxelGridder {
             return Err(EventsError::InvalidArgument("voxel grid too large".into()));
         }
         let (ring, per_plane) = (vec![0.0; 2 * height * width], (height * width).div_ceil(CHUNK));
-        Ok(VoxelGridder { bins, height, width, ring, nonzero_chunks: vec![false; bins * per_plane] })
+        #[cfg(target_arch = "x86_64")]
+        let batches = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512dq");
+        #[cfg(not(target_arch = "x86_64"))]
+        let batches = false;
+        Ok(VoxelGridder { bins, height, width, ring, nonzero_chunks: vec![false; bins * per_plane], batches })
     }
 
     fn len(&self) -> usize {
@@ -153,7 +159,7 @@ impl VoxelGridder {
         let n = ev.t.len();
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512dq") && 2 * hw <= i32::MAX as usize {
+        if self.batches && 2 * hw <= i32::MAX as usize {
             let mut batch = Batch::new();
             while done + LANES <= n {
                 let k = done..done + LANES;
@@ -548,13 +554,25 @@ pub fn voxel_grid(events: &Events, t0: i64, t1: i64, bins: usize, height: usize,
 mod tests {
     use super::*;
 
+    /// The raw grid, by the scalar path and (where the CPU has it) the AVX-512 batches, which
+    /// must agree bit for bit.
     fn raw(events: &Events, t0: i64, t1: i64, b: usize, h: usize, w: usize) -> Vec<f32> {
-        let mut g = VoxelGridder::new(b, h, w).unwrap();
-        // NaN: accumulate must overwrite every value of its output.
-        let mut out = vec![f32::NAN; b * h * w];
-        let _ = g.accumulate(events, t0, t1, &mut out);
-        assert!(g.ring.iter().all(|&v| v == 0.0), "ring left non-zero");
-        out
+        let mut results = Vec::new();
+        for batches in [false, true] {
+            let mut g = VoxelGridder::new(b, h, w).unwrap();
+            if batches && !g.batches {
+                continue; // not on this CPU
+            }
+            g.batches = batches;
+            // NaN: accumulate must overwrite every value of its output.
+            let mut out = vec![f32::NAN; b * h * w];
+            let _ = g.accumulate(events, t0, t1, &mut out);
+            assert!(g.ring.iter().all(|&v| v == 0.0), "ring left non-zero");
+            results.push(out);
+        }
+        let bits = |g: &[f32]| g.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert!(results.iter().all(|r| bits(r) == bits(&results[0])), "batches and scalar path differ");
+        results.swap_remove(0)
     }
 
     /// The straightforward accumulation (the kernel before the ring): a plain `[B, H, W]` array,
@@ -716,9 +734,13 @@ mod tests {
             for sorted in [true, false] {
                 let ev = random_events(&mut rng, n, h, w, 0, 500, sorted);
                 let want = reference_normalise(&reference_accumulate(&ev, 0, 500, b, h, w));
-                let (got, _) = VoxelGridder::new(b, h, w).unwrap().grid(&ev, 0, 500).unwrap();
-                let bits = |g: &[f32]| g.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-                assert!(bits(&got.data) == bits(&want), "{b}x{h}x{w} sorted={sorted}");
+                for batches in [false, true] {
+                    let mut g = VoxelGridder::new(b, h, w).unwrap();
+                    g.batches &= batches;
+                    let (got, _) = g.grid(&ev, 0, 500).unwrap();
+                    let bits = |g: &[f32]| g.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert!(bits(&got.data) == bits(&want), "{b}x{h}x{w} sorted={sorted} batches={batches}");
+                }
             }
         }
     }
