@@ -101,6 +101,7 @@ pub fn rectify_map_size(path: &Path) -> Result<SensorSize> {
 /// The sensor size of a sequence folder: its left `rectify_map.h5` (DSEC: 480 x 640).
 pub fn sequence_sensor_size(root: &Path) -> Result<SensorSize> {
     let map = root.join("events").join("left").join("rectify_map.h5");
+    // Named from the folder the user gave, which is what they can check.
     if !map.is_file() {
         return Err(EventsError::Missing { path: root.into(), what: "events/left/rectify_map.h5".into() });
     }

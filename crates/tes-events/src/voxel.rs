@@ -169,15 +169,9 @@ impl VoxelGridder {
                     let i = done + e;
                     if batch.fast >> e & 1 == 1 {
                         let b0 = batch.b0[e] as usize;
-                        if b0 > acc.lo {
-                            acc.fl.advance(acc.out, acc.lo, b0);
-                            acc.lo = b0;
-                        }
+                        acc.reach(b0);
                         if b0 == acc.lo {
-                            let (r0, r1) = batch.rows(e);
-                            let o = batch.offset[e] as usize;
-                            add4(&mut acc.fl.ring[o..o + 4], r0);
-                            add4(&mut acc.fl.ring[o + 2 * w..o + 2 * w + 4], r1);
+                            acc.add_interior(batch.offset[e] as usize, batch.rows(e));
                             continue;
                         }
                     }
@@ -295,6 +289,24 @@ struct Accumulator<'a> {
 }
 
 impl Accumulator<'_> {
+    /// Makes `b0`, `b0 + 1` the active planes if the events have moved past `lo`.
+    #[inline(always)]
+    fn reach(&mut self, b0: usize) {
+        if b0 > self.lo {
+            self.fl.advance(self.out, self.lo, b0);
+            self.lo = b0;
+        }
+    }
+
+    /// An interior event in the active planes: per row, 16 contiguous bytes of the ring from
+    /// `o` (x0 slot 0, x0 slot 1, x0+1 slot 0, x0+1 slot 1), one 4-float add each.
+    #[inline(always)]
+    fn add_interior(&mut self, o: usize, (row0, row1): ([f32; 4], [f32; 4])) {
+        let w = self.frame.w;
+        add4(&mut self.fl.ring[o..o + 4], row0);
+        add4(&mut self.fl.ring[o + 2 * w..o + 2 * w + 4], row1);
+    }
+
     /// One event, any: the reference path (and the one for events the batches leave).
     #[inline(always)]
     fn event(&mut self, t: i64, x: f32, y: f32, p: i8) {
@@ -315,10 +327,7 @@ impl Accumulator<'_> {
         // Through isize (tn >= 0): f32 <-> usize conversions take several instructions each.
         // SAFETY: t is in [t0, t1), so tn is finite and in [0, bins - 1].
         let b0 = (unsafe { tn.to_int_unchecked::<isize>() }).min(nb as isize - 2) as usize;
-        if b0 > self.lo {
-            self.fl.advance(self.out, self.lo, b0);
-            self.lo = b0;
-        }
+        self.reach(b0);
         let lo = self.lo;
         let ft = tn - b0 as isize as f32;
         let (x0, y0) = (floor(x), floor(y));
@@ -328,12 +337,9 @@ impl Accumulator<'_> {
         let wy0 = 1.0 - fy;
         let wx0 = 1.0 - fx;
         if b0 == lo && x0 >= 0 && y0 >= 0 && (x0 as usize) + 1 < w && (y0 as usize) + 1 < h {
-            // Interior event in the active planes: per row, 16 contiguous bytes
-            // (x0 slot 0, x0 slot 1, x0+1 slot 0, x0+1 slot 1), one 4-float add.
             let ws = [wt[b0 % 2], wt[1 - b0 % 2]]; // the weights of slots 0 and 1
-            let o = (y0 as usize * w + x0 as usize) * 2;
-            add4(&mut self.fl.ring[o..o + 4], row_products(wy0 * wx0, wy0 * fx, ws));
-            add4(&mut self.fl.ring[o + 2 * w..o + 2 * w + 4], row_products(fy * wx0, fy * fx, ws));
+            let rows = (row_products(wy0 * wx0, wy0 * fx, ws), row_products(fy * wx0, fy * fx, ws));
+            self.add_interior((y0 as usize * w + x0 as usize) * 2, rows);
         } else {
             // Border or backwards in time (b0 < lo): per plane, add where its sum lives now.
             for (yy, wy) in [(y0, wy0), (y0 + 1, fy)] {

@@ -41,9 +41,7 @@ pub fn cost_volume_warp(
         return Ok(());
     }
     if (d + 2).saturating_mul(BAND_ROWS * w) > MAX_PLANE || h * w > MAX_PLANE {
-        return Err(KernelError::ShapeOverflow {
-            shape: cost_shape.to_vec(),
-        });
+        return Err(KernelError::ShapeOverflow { shape: cost_shape.to_vec() });
     }
     let out = DisjointOut::new(out);
     // One task per band of rows of one sample: the band's taps and disparity coordinates are
@@ -64,12 +62,7 @@ pub fn cost_volume_warp(
             let rows = band * BAND_ROWS..((band + 1) * BAND_ROWS).min(h);
             let out_band = |ci: usize, di: usize| {
                 // SAFETY: these rows of sample `ni` are this task's band and no other's.
-                unsafe {
-                    out.slice(
-                        (((ni * c + ci) * d + di) * h + rows.start) * w,
-                        rows.len() * w,
-                    )
-                }
+                unsafe { out.slice((((ni * c + ci) * d + di) * h + rows.start) * w, rows.len() * w) }
             };
             warp_band(volumes, [d, h, w], rows.clone(), &flow, scratch, out_band);
         }));
@@ -175,12 +168,9 @@ mod tests {
                 for di in 0..d {
                     for y in 0..h {
                         for x in 0..w {
-                            let f = |k: usize, yy: usize, xx: usize| {
-                                sf[((ni * 4 + k) * h + yy) * w + xx]
-                            };
+                            let f = |k: usize, yy: usize, xx: usize| sf[((ni * 4 + k) * h + yy) * w + xx];
                             let xr = (x as isize - di as isize).clamp(0, w as isize - 1) as usize;
-                            let pd =
-                                (di as f32 + f(0, y, x) - f(1, y, xr)).clamp(0.0, (d - 1) as f32);
+                            let pd = (di as f32 + f(0, y, x) - f(1, y, xr)).clamp(0.0, (d - 1) as f32);
                             let px = x as f32 + f(0, y, x);
                             let py = y as f32 + f(2, y, x);
                             let (d0, x0, y0) = (pd.floor(), px.floor(), py.floor());
@@ -190,10 +180,7 @@ mod tests {
                                 let di2 = (d0 as usize + dd).min(d - 1);
                                 for (yy, wy) in [(0, 1.0 - ty), (1, ty)] {
                                     for (xx, wx) in [(0, 1.0 - tx), (1, tx)] {
-                                        v += wd
-                                            * wy
-                                            * wx
-                                            * at(ni, ci, di2, y0 as isize + yy, x0 as isize + xx);
+                                        v += wd * wy * wx * at(ni, ci, di2, y0 as isize + yy, x0 as isize + xx);
                                     }
                                 }
                             }
@@ -207,19 +194,15 @@ mod tests {
     }
 
     fn lcg(seed: &mut u64) -> f32 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
     #[test]
     fn matches_per_element_reference() {
-        let shape = [2, 3, 5, 4, 70]; // W > COLS exercises the column runs
+        let shape = [2, 3, 5, 4, 70]; // W = 70: full and partial 16-pixel groups per row
         let mut seed = 7;
-        let cost: Vec<f32> = (0..shape.iter().product())
-            .map(|_| lcg(&mut seed))
-            .collect();
+        let cost: Vec<f32> = (0..shape.iter().product()).map(|_| lcg(&mut seed)).collect();
         let sf: Vec<f32> = (0..2 * 4 * 4 * 70).map(|_| 3.0 * lcg(&mut seed)).collect();
         let mut out = vec![0.0; cost.len()];
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
@@ -247,17 +230,11 @@ mod tests {
         sf[4..8].fill(-1.0);
         let mut out = vec![0.0; 12];
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
-        assert_eq!(
-            out,
-            vec![4., 5., 6., 7., 8., 9., 10., 11., 8., 9., 10., 11.]
-        );
+        assert_eq!(out, vec![4., 5., 6., 7., 8., 9., 10., 11., 8., 9., 10., 11.]);
         // A huge disparity flow reads the border plane.
         sf[4..8].fill(-1e30);
         cost_volume_warp(&cost, shape, &sf, &mut out).unwrap();
-        assert_eq!(
-            out,
-            vec![8., 9., 10., 11., 8., 9., 10., 11., 8., 9., 10., 11.]
-        );
+        assert_eq!(out, vec![8., 9., 10., 11., 8., 9., 10., 11., 8., 9., 10., 11.]);
     }
 
     #[test]

@@ -1,5 +1,7 @@
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use crate::gather::lane_mask;
 use crate::{KernelError, check_len, element_count};
 
 /// Pixels whose softmax statistics are accumulated together (stack arrays, vectorised loops).
@@ -63,7 +65,8 @@ fn entropy_block(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut
     entropy_block_scalar(volume, d, plane, start, out);
 }
 
-/// The portable path, and the reference of the AVX-512 one (same operations, same bits).
+/// The portable path, and the reference of the AVX-512 one (which agrees to rounding:
+/// `vector_and_scalar_paths_agree`).
 fn entropy_block_scalar(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut [f32]) {
     let len = out.len();
     let mut max = [f32::NEG_INFINITY; BLOCK];
@@ -106,10 +109,7 @@ unsafe fn entropy_block_avx512(volume: &[f32], d: usize, plane: usize, start: us
     // CHUNKS chunks of 16 pixels side by side: independent chains for the out-of-order core
     // (each chunk's chain - max, then exp, then sums - is long against its work at small D).
     for c in (0..len).step_by(16 * CHUNKS) {
-        let mask: [__mmask16; CHUNKS] = std::array::from_fn(|j| {
-            let lanes = len.saturating_sub(c + 16 * j).min(16);
-            if lanes == 16 { !0 } else { (1u16 << lanes) - 1 }
-        });
+        let mask: [__mmask16; CHUNKS] = std::array::from_fn(|j| lane_mask(len.saturating_sub(c + 16 * j)));
         let at = |di: usize, j: usize| volume.as_ptr().wrapping_add(di * plane + start + c + 16 * j);
         // SAFETY (whole block): the masked lanes are pixels `start + c ..` of each plane, in
         // `volume` (the caller's contract); masked-off lanes are not read.

@@ -73,8 +73,9 @@ struct Group {
     inside: [u16; 4],
 }
 
+/// The mask of the first `lanes` of 16 (all 16 from 16 on).
 #[cfg(target_arch = "x86_64")]
-fn lane_mask(lanes: usize) -> u16 {
+pub(crate) fn lane_mask(lanes: usize) -> u16 {
     if lanes >= LANES { !0 } else { (1u16 << lanes) - 1 }
 }
 
@@ -466,19 +467,11 @@ impl LerpRun {
         (self.band, self.path, self.max_lo) = (band, path, 0);
         #[cfg(target_arch = "x86_64")]
         if path == Path::Avx512 {
-            // Group `(start, lanes)` of a plane: a first short one up to the alignment, then 16s.
+            // A plane's groups: a first short one up to the alignment, then 16s.
             let first = (LANES - phase % LANES) % LANES;
-            let mut groups = Vec::new();
-            let mut k = 0;
-            while k < band {
-                let lanes = if k == 0 && first > 0 { first.min(band) } else { LANES.min(band - k) };
-                groups.push((k, lanes));
-                k += lanes;
-            }
-            self.groups_per_plane = groups.len();
             // SAFETY: AVX-512F is present (`path` comes from `Path::detect`); coords holds
-            // `planes * band` values (asserted); the groups tile `0..band`.
-            return unsafe { self.build_avx512(coords, planes, &groups) };
+            // `planes * band` values (asserted).
+            return unsafe { self.build_avx512(coords, planes, first) };
         }
         self.lo.clear();
         self.frac.clear();
@@ -496,7 +489,7 @@ impl LerpRun {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn build_avx512(&mut self, coords: &[f32], planes: usize, groups: &[(usize, usize)]) {
+    unsafe fn build_avx512(&mut self, coords: &[f32], planes: usize, first: usize) {
         use std::arch::x86_64::*;
         let band = self.band;
         let n = planes * band;
@@ -508,7 +501,9 @@ impl LerpRun {
         let (band_i, nan_plane) = (_mm512_set1_epi32(band as i32), _mm512_set1_epi32(planes as i32));
         let mut max_lo = 0;
         for p in 0..planes {
-            for &(k, lanes) in groups {
+            let mut k = 0;
+            while k < band {
+                let lanes = if k == 0 && first > 0 { first.min(band) } else { LANES.min(band - k) };
                 let lm = lane_mask(lanes);
                 let e = p * band + k;
                 // SAFETY (whole block): lanes `lm` of entries `e ..` are in `coords` and the
@@ -537,8 +532,10 @@ impl LerpRun {
                     }
                     self.groups.push(g);
                 }
+                k += lanes;
             }
         }
+        self.groups_per_plane = self.groups.len() / planes;
         self.max_lo = max_lo;
     }
 
@@ -645,11 +642,7 @@ unsafe fn lerp_avx2(values: &[f32], lo: &[u32], upper: usize, frac: &[f32], out:
 #[inline(always)]
 fn floor(v: f32) -> isize {
     let t = v as isize;
-    if (t as f32) > v {
-        t - 1
-    } else {
-        t
-    }
+    if (t as f32) > v { t - 1 } else { t }
 }
 
 #[cfg(test)]

@@ -57,25 +57,15 @@ pub(crate) fn element_count(shape: &[usize]) -> Result<usize, KernelError> {
     shape
         .iter()
         .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-        .ok_or_else(|| KernelError::ShapeOverflow {
-            shape: shape.to_vec(),
-        })
+        .ok_or_else(|| KernelError::ShapeOverflow { shape: shape.to_vec() })
 }
 
 /// Checks that `buffer` holds exactly `expected` elements.
-pub(crate) fn check_len(
-    name: &'static str,
-    expected: usize,
-    got: usize,
-) -> Result<(), KernelError> {
+pub(crate) fn check_len(name: &'static str, expected: usize, got: usize) -> Result<(), KernelError> {
     if expected == got {
         Ok(())
     } else {
-        Err(KernelError::BufferLength {
-            name,
-            expected,
-            got,
-        })
+        Err(KernelError::BufferLength { name, expected, got })
     }
 }
 
@@ -97,10 +87,7 @@ unsafe impl Sync for DisjointOut {}
 
 impl DisjointOut {
     pub(crate) fn new(out: &mut [f32]) -> DisjointOut {
-        DisjointOut {
-            ptr: out.as_mut_ptr(),
-            len: out.len(),
-        }
+        DisjointOut { ptr: out.as_mut_ptr(), len: out.len() }
     }
 
     /// The first of `count` runs of `len` values, `stride` apart from `start`, all checked to

@@ -31,20 +31,14 @@ pub fn spatial_warp(
     let [n, c, h, w] = x_shape;
     let total = element_count(&x_shape)?;
     check_len("SpatialWarp x", total, x.len())?;
-    check_len(
-        "SpatialWarp flow",
-        element_count(&[n, 2, h, w])?,
-        flow.len(),
-    )?;
+    check_len("SpatialWarp flow", element_count(&[n, 2, h, w])?, flow.len())?;
     check_len("SpatialWarp output", total, out.len())?;
     if total == 0 {
         return Ok(());
     }
     let plane = h * w; // no overflow: every dimension is non-zero and the product fits
     if plane > MAX_PLANE {
-        return Err(KernelError::ShapeOverflow {
-            shape: x_shape.to_vec(),
-        });
+        return Err(KernelError::ShapeOverflow { shape: x_shape.to_vec() });
     }
     // One task per band of rows of one sample: the taps of each pixel are computed once and
     // applied to all C channels, plane by plane.

@@ -207,11 +207,9 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
-        // The rectified frame is the rectify map's (480 x 640 for DSEC itself).
+        // The rectified frame is the rectify map's (480 x 640 for DSEC itself); events_source
+        // checks it against the model's.
         let s = tes_events::dsec::sequence_sensor_size(&first)?;
-        if s != sensor {
-            bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
-        }
         let dsec_size = tes_events::dsec::DSEC_SIZE;
         if args.dsec_submission.is_some() && s != dsec_size {
             bail!("--dsec-submission: the benchmark takes {}x{} disparity, this sequence is {}x{}", dsec_size.height, dsec_size.width, s.height, s.width);
