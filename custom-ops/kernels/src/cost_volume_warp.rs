@@ -1,8 +1,7 @@
 use std::cell::RefCell;
 
-use rayon::prelude::*;
-
 use crate::gather::{store_fence, LerpRun, TapRun, MAX_PLANE};
+use crate::parallel::{for_each_task, row_bands};
 use crate::{check_len, element_count, DisjointOut, KernelError};
 
 /// Cost-volume warping function `W_c` (paper Eq. 3) with the disparity flow of Eq. 2.
@@ -40,17 +39,16 @@ pub fn cost_volume_warp(
     if total == 0 {
         return Ok(());
     }
-    if (d + 2).saturating_mul(BAND_ROWS * w) > MAX_PLANE || h * w > MAX_PLANE {
+    // One task per band of rows of one sample: the band's taps and disparity coordinates are
+    // computed once and applied to every channel; each disparity plane is read band by band.
+    let bands = row_bands(h, BAND_ROWS);
+    if (d + 2).saturating_mul(bands.max_rows() * w) > MAX_PLANE || h * w > MAX_PLANE {
         return Err(KernelError::ShapeOverflow { shape: cost_shape.to_vec() });
     }
     let out = DisjointOut::new(out);
-    // One task per band of rows of one sample: the band's taps and disparity coordinates are
-    // computed once and applied to every channel; each disparity plane is read band by band.
-    let bands = h.div_ceil(BAND_ROWS);
-    (0..n * bands)
-        .into_par_iter()
-        .for_each(|task| SCRATCH.with_borrow_mut(|scratch| {
-            let (ni, band) = (task / bands, task % bands);
+    for_each_task(n * bands.len(), |task| {
+        SCRATCH.with_borrow_mut(|scratch| {
+            let (ni, band) = (task / bands.len(), task % bands.len());
             let plane = h * w;
             let volumes = &cost[ni * c * d * plane..][..c * d * plane];
             let s = &sf[ni * 4 * plane..][..4 * plane];
@@ -59,24 +57,26 @@ pub fn cost_volume_warp(
                 dx_right: &s[plane..2 * plane],
                 dy_left: &s[2 * plane..3 * plane],
             };
-            let rows = band * BAND_ROWS..((band + 1) * BAND_ROWS).min(h);
+            let rows = bands.rows(band);
             let out_band = |ci: usize, di: usize| {
                 // SAFETY: these rows of sample `ni` are this task's band and no other's.
                 unsafe { out.slice((((ni * c + ci) * d + di) * h + rows.start) * w, rows.len() * w) }
             };
             warp_band(volumes, [d, h, w], rows.clone(), &flow, scratch, out_band);
-        }));
+        })
+    });
     Ok(())
 }
 
 thread_local! {
-    /// Each worker's band buffers, kept between calls (about 1 MB at the DSEC state shape):
+    /// Each thread's band buffers, kept between calls (about 1 MB at the DSEC state shape):
     /// allocated per task they were mapped and faulted in afresh on every call.
     static SCRATCH: RefCell<BandScratch> = RefCell::default();
 }
 
-/// Rows per task: enough that the rows a band's bilinear taps read around it are mostly read
-/// once, few enough that the band's buffers stay in L2.
+/// Rows per task, about (`parallel::row_bands` evens the bands out over the threads): enough
+/// that the rows a band's bilinear taps read around it are mostly read once, few enough that
+/// the band's buffers stay in L2.
 const BAND_ROWS: usize = 8;
 
 struct StereoFlow<'a> {
@@ -85,7 +85,7 @@ struct StereoFlow<'a> {
     dy_left: &'a [f32],
 }
 
-/// Per-task buffers, reused across the bands a worker takes.
+/// Per-task buffers, reused across the bands a thread takes.
 #[derive(Default)]
 struct BandScratch {
     /// Bilinear taps of each pixel of the band, `[B, W]`.
@@ -114,15 +114,20 @@ fn warp_band<'a>(
     let band = rows.len() * w; // values per plane of the band
     let BandScratch { taps, coords, disparity, sampled } = scratch;
     taps.build(h, w, rows.clone(), flow.dx_left, flow.dy_left);
-    coords.clear();
-    for di in 0..d {
-        for row in rows.clone() {
+    coords.resize(d * band, 0.0);
+    for (di, plane_coords) in coords.chunks_exact_mut(band).enumerate() {
+        for (row, out) in rows.clone().zip(plane_coords.chunks_exact_mut(w)) {
             let left = &flow.dx_left[row * w..][..w];
             let right = &flow.dx_right[row * w..][..w];
             // Eq. 2: Δx^R is read at the matching right-image column w - d, clamped to 0.
             let clamped = di.min(w);
-            coords.extend(left[..clamped].iter().map(|&l| di as f32 + l - right[0]));
-            coords.extend(left[clamped..].iter().zip(right).map(|(&l, &r)| di as f32 + l - r));
+            let (edge, rest) = out.split_at_mut(clamped);
+            for (o, &l) in edge.iter_mut().zip(&left[..clamped]) {
+                *o = di as f32 + l - right[0];
+            }
+            for ((o, &l), &r) in rest.iter_mut().zip(&left[clamped..]).zip(right) {
+                *o = di as f32 + l - r;
+            }
         }
     }
     // Outputs far larger than the caches go out with streaming stores (no read of each line

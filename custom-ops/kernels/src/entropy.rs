@@ -1,8 +1,7 @@
-use rayon::prelude::*;
-
 #[cfg(target_arch = "x86_64")]
 use crate::gather::lane_mask;
-use crate::{KernelError, check_len, element_count};
+use crate::parallel::for_each_task;
+use crate::{DisjointOut, KernelError, check_len, element_count};
 
 /// Pixels whose softmax statistics are accumulated together (stack arrays, vectorised loops).
 const BLOCK: usize = 256;
@@ -45,10 +44,15 @@ pub fn entropy(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32]) -> Res
         out.fill(f32::NAN);
         return Ok(());
     }
-    out.par_chunks_mut(plane).zip(logits.par_chunks(d * plane)).for_each(|(out_plane, volume)| {
-        out_plane.par_chunks_mut(BLOCK).enumerate().for_each(|(b, out_block)| {
-            entropy_block(volume, d, plane, b * BLOCK, out_block);
-        });
+    // One task per block of pixels of one sample.
+    let blocks = plane.div_ceil(BLOCK);
+    let out = DisjointOut::new(out);
+    for_each_task(n * blocks, |task| {
+        let (ni, start) = (task / blocks, task % blocks * BLOCK);
+        let len = BLOCK.min(plane - start);
+        // SAFETY: these pixels of sample `ni` are this task's block and no other's.
+        let out_block = unsafe { out.slice(ni * plane + start, len) };
+        entropy_block(&logits[ni * d * plane..][..d * plane], d, plane, start, out_block);
     });
     Ok(())
 }

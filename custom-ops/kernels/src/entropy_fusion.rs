@@ -1,6 +1,5 @@
-use rayon::prelude::*;
-
-use crate::{KernelError, check_len, element_count};
+use crate::parallel::for_each_task;
+use crate::{DisjointOut, KernelError, check_len, element_count};
 
 /// Entropy-based cost fusion (paper Sec. 3.3, "Weighted sum of C_t and C̃_t finalizes the cost
 /// fusion"): `out(n,c,d,h,w) = w(n,0,h,w) * cost(n,c,d,h,w) + w(n,1,h,w) * warped_cost(n,c,d,h,w)`,
@@ -29,17 +28,19 @@ pub fn entropy_fusion(
     }
     let plane = h * wd;
     let per_sample = c * d;
-    out.par_chunks_mut(plane)
-        .zip(cost.par_chunks(plane).zip(warped_cost.par_chunks(plane)))
-        .enumerate()
-        .for_each(|(i, (o, (a, b)))| {
-            let ni = i / per_sample;
-            let w0 = &w[2 * ni * plane..][..plane];
-            let w1 = &w[(2 * ni + 1) * plane..][..plane];
-            for ((((o, &a), &b), &w0), &w1) in o.iter_mut().zip(a).zip(b).zip(w0).zip(w1) {
-                *o = w0 * a + w1 * b;
-            }
-        });
+    let out = DisjointOut::new(out);
+    // One task per (channel, disparity) plane.
+    for_each_task(n * per_sample, |i| {
+        let ni = i / per_sample;
+        let w0 = &w[2 * ni * plane..][..plane];
+        let w1 = &w[(2 * ni + 1) * plane..][..plane];
+        let (a, b) = (&cost[i * plane..][..plane], &warped_cost[i * plane..][..plane]);
+        // SAFETY: plane `i` is this task's and no other's.
+        let o = unsafe { out.slice(i * plane, plane) };
+        for ((((o, &a), &b), &w0), &w1) in o.iter_mut().zip(a).zip(b).zip(w0).zip(w1) {
+            *o = w0 * a + w1 * b;
+        }
+    });
     Ok(())
 }
 

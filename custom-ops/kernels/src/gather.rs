@@ -6,12 +6,13 @@
 //! time, give the same bits:
 //! * scalar;
 //! * AVX2: eight-lane gathers;
-//! * AVX-512: groups of up to 16 neighbouring entries (pixels of one image row for the taps).
-//!   Where the flow is smooth (a network's is), a group's values lie in a few rows of the plane
-//!   (or a few disparity planes), so the group reads those with contiguous loads and picks each
-//!   lane's value with a permute (or a masked blend) instead of gathering it: a gather costs a
-//!   load per element, and gathers were 70 % of a warp's time. Other groups (the top and
-//!   bottom image rows, NaN, flows that spread a group over more rows) gather.
+//! * AVX-512: groups of up to 16 consecutive entries of the band (a group of taps may end one
+//!   image row and start the next). Where the flow is smooth (a network's is), a group's values
+//!   lie in a few rows of the plane (or a few disparity planes), so the group reads those with
+//!   contiguous loads and picks each lane's value with a permute (or a masked blend) instead of
+//!   gathering it: a gather costs a load per element, and gathers were 70 % of a warp's time.
+//!   Other groups (sample points outside or NaN, flows that spread a group over more rows, the
+//!   rare window that lies partly outside the plane) gather.
 //!
 //! A neighbour outside the plane contributes exactly 0 on every path (masked, not read), so
 //! non-finite values in a plane reach only the samples that read them inside the plane.
@@ -20,7 +21,7 @@ use std::ops::Range;
 
 use crate::DisjointOut;
 
-/// Entries per AVX-512 group (a [`TapRun`] group never spans two image rows).
+/// Entries per AVX-512 group.
 const LANES: usize = 16;
 
 /// Largest plane (`H * W`) the gathers index: their indices are 32-bit, as AVX2's are.
@@ -58,14 +59,17 @@ impl Path {
 }
 
 /// How one AVX-512 group of up to [`LANES`] consecutive entries reads its values: from a window
-/// of `rows` rows (plane rows of a [`TapRun`], disparity planes of a [`LerpRun`]) starting at
-/// `base`, or, with `rows == 0`, by gathering.
+/// of `rows` rows (rows of 32 plane values for a [`TapRun`], starting at its `rows_at`; disparity
+/// planes of a [`LerpRun`], from `base`), or, with `rows == 0`, by gathering.
 #[derive(Clone, Copy, Debug, Default)]
 struct Group {
     /// Index of the group's first entry in the run.
     start: u32,
-    lanes: u8,
+    /// Its lanes, the first `n` of 16 ([`lane_mask`]).
+    lanes: u16,
     rows: u8,
+    /// TapRun: some tap of the group is outside the plane (masked to 0).
+    border: bool,
     base: u32,
     /// Lanes whose first window row is row 1, row 2 (the others': row 0).
     shifted: [u16; 2],
@@ -137,6 +141,8 @@ pub(crate) struct TapRun {
     path: Path,
     /// AVX-512 only: the groups, and per entry its lane's column in its group's window.
     groups: Vec<Group>,
+    /// Per group, where in a plane each of its window rows starts.
+    rows_at: Vec<[u32; 4]>,
     local: Vec<i32>,
 }
 
@@ -150,6 +156,7 @@ impl TapRun {
     fn build_with(&mut self, path: Path, h: usize, w: usize, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
         assert!(fx.len() == h * w && fy.len() == h * w && rows.end <= h && h * w <= MAX_PLANE);
         self.groups.clear();
+        self.rows_at.clear();
         (self.h, self.w, self.path) = (h, w, path);
         #[cfg(target_arch = "x86_64")]
         if path == Path::Avx512 {
@@ -265,9 +272,12 @@ impl TapRun {
         }
     }
 
-    /// [`Taps::new`] for sixteen pixels of a row at a time, plus each group's window: the rows
-    /// `y0_min ..= y0_max + 1` and 32 columns from `x0_min`, when every tap of the group is
-    /// inside the plane, at most 4 rows, and the columns fit.
+    /// [`Taps::new`] for sixteen consecutive pixels of the band at a time, plus each group's
+    /// window when every sample point is in range, its taps lie in at most 4 rows of 32 values
+    /// and no window row lies partly outside the plane. Groups cross row ends: 16-pixel groups
+    /// of whole rows left a short group at the end of each (11 groups per 162-pixel row, not
+    /// 10.1). A window row wholly outside the plane (the rows -1 and `h`) is read from row 0:
+    /// every tap there is outside and masked, so the top and bottom rows need not gather.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn build_avx512(&mut self, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
@@ -284,72 +294,120 @@ impl TapRun {
         let (wf, hf) = (_mm512_set1_ps(w as f32), _mm512_set1_ps(h as f32));
         let (wi, hi) = (_mm512_set1_epi32(w as i32), _mm512_set1_epi32(h as i32));
         let (zero_i, one_i) = (_mm512_setzero_si512(), _mm512_set1_epi32(1));
-        for row in rows.clone() {
-            for c0 in (0..w).step_by(LANES) {
-                let lanes = (w - c0).min(LANES);
-                let lm = lane_mask(lanes);
-                let (i, k) = (row * w + c0, (row - rows.start) * w + c0);
-                // SAFETY (whole block): lanes `lm` of pixels `i ..` are in the flow planes and
-                // of entries `k ..` in the run's arrays (sized `n` above); masked-off lanes are
-                // neither read nor written.
-                unsafe {
-                    let col = _mm512_add_epi32(_mm512_set1_epi32(c0 as i32), iota);
-                    let sx = _mm512_add_ps(_mm512_cvtepi32_ps(col), _mm512_maskz_loadu_ps(lm, fx.as_ptr().add(i)));
-                    let sy = _mm512_add_ps(_mm512_set1_ps(row as f32), _mm512_maskz_loadu_ps(lm, fy.as_ptr().add(i)));
-                    // Taps::new's range test (NaN fails it); converting only those lanes.
-                    let inside = lm
-                        & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sx, minus_one)
-                        & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sx, wf)
-                        & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sy, minus_one)
-                        & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sy, hf);
-                    const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
-                    let (x0f, y0f) = (_mm512_roundscale_ps::<FLOOR>(sx), _mm512_roundscale_ps::<FLOOR>(sy));
-                    let (tx, ty) = (_mm512_sub_ps(sx, x0f), _mm512_sub_ps(sy, y0f));
-                    let (x0, y0) = (_mm512_maskz_cvttps_epi32(inside, x0f), _mm512_maskz_cvttps_epi32(inside, y0f));
-                    let (x1, y1) = (_mm512_add_epi32(x0, one_i), _mm512_add_epi32(y0, one_i));
-                    // In range, x0 >= -1 and x0 < w, so only these bounds can fail.
-                    let (in_x0, in_x1) = (_mm512_cmpge_epi32_mask(x0, zero_i), _mm512_cmplt_epi32_mask(x1, wi));
-                    let (in_y0, in_y1) = (_mm512_cmpge_epi32_mask(y0, zero_i), _mm512_cmplt_epi32_mask(y1, hi));
-                    let at = [
-                        inside & in_y0 & in_x0,
-                        inside & in_y0 & in_x1,
-                        inside & in_y1 & in_x0,
-                        inside & in_y1 & in_x1,
-                    ];
-                    let (ux, uy) = (_mm512_sub_ps(one, tx), _mm512_sub_ps(one, ty));
-                    let wts = [_mm512_mul_ps(uy, ux), _mm512_mul_ps(uy, tx), _mm512_mul_ps(ty, ux), _mm512_mul_ps(ty, tx)];
-                    let i00 = _mm512_add_epi32(_mm512_mullo_epi32(y0, wi), x0);
-                    let i10 = _mm512_add_epi32(i00, wi);
-                    let idx = [i00, _mm512_add_epi32(i00, one_i), i10, _mm512_add_epi32(i10, one_i)];
-                    let mut bits = _mm512_setzero_si512();
-                    for j in 0..4 {
-                        _mm512_mask_storeu_epi32(self.idx[j].as_mut_ptr().add(k).cast(), lm, _mm512_maskz_mov_epi32(at[j], idx[j]));
-                        _mm512_mask_storeu_ps(self.wt[j].as_mut_ptr().add(k), lm, _mm512_maskz_mov_ps(at[j], wts[j]));
-                        bits = _mm512_mask_mov_epi32(bits, at[j], _mm512_or_si512(bits, _mm512_set1_epi32(1 << j)));
+        let first = rows.start * w;
+        for k in (0..n).step_by(LANES) {
+            let lanes = (n - k).min(LANES);
+            let lm = lane_mask(lanes);
+            let i = first + k;
+            // SAFETY (whole block): lanes `lm` of pixels `i ..` are in the flow planes and
+            // of entries `k ..` in the run's arrays (sized `n` above); masked-off lanes are
+            // neither read nor written.
+            unsafe {
+                // The group's 16 consecutive pixels may continue on the next row(s).
+                let (mut row, mut col) = (_mm512_set1_epi32((i / w) as i32), _mm512_add_epi32(_mm512_set1_epi32((i % w) as i32), iota));
+                loop {
+                    let wrap = _mm512_mask_cmpge_epi32_mask(lm, col, wi);
+                    if wrap == 0 {
+                        break;
                     }
-                    _mm512_mask_cvtepi32_storeu_epi8(self.inside.as_mut_ptr().add(k).cast(), lm, bits);
-                    let mut g = Group { start: k as u32, lanes: lanes as u8, inside: at, ..Group::default() };
-                    // A window needs every sample point in range and its rows y0, y0 + 1 in the
-                    // plane; columns x0 = -1 and x0 + 1 = w are read from the window (the next
-                    // or previous row, in bounds) and masked to 0 as outside taps.
-                    if inside == lm && in_y0 & in_y1 & lm == lm {
-                        let (xmin, xmax) = (_mm512_mask_reduce_min_epi32(lm, x0), _mm512_mask_reduce_max_epi32(lm, x0));
-                        let (ymin, ymax) = (_mm512_mask_reduce_min_epi32(lm, y0), _mm512_mask_reduce_max_epi32(lm, y0));
-                        let window_rows = (ymax - ymin + 2) as usize;
-                        let base = ymin as isize * w as isize + xmin as isize;
-                        // Columns x0 - xmin and x0 + 1 - xmin index the 32 loaded.
-                        if xmax - xmin < 31 && window_rows <= 4 && base >= 0 && base as usize + (window_rows - 1) * w + 32 <= h * w {
-                            let dy = _mm512_sub_epi32(y0, _mm512_set1_epi32(ymin));
-                            g.rows = window_rows as u8;
-                            g.base = base as u32; // >= 0, and < h * w <= MAX_PLANE
-                            g.shifted = [
-                                _mm512_mask_cmpeq_epi32_mask(lm, dy, one_i),
-                                _mm512_mask_cmpeq_epi32_mask(lm, dy, _mm512_set1_epi32(2)),
-                            ];
-                            let local = _mm512_sub_epi32(x0, _mm512_set1_epi32(xmin));
-                            _mm512_mask_storeu_epi32(self.local.as_mut_ptr().add(k), lm, local);
+                    col = _mm512_mask_sub_epi32(col, wrap, col, wi);
+                    row = _mm512_mask_add_epi32(row, wrap, row, one_i);
+                }
+                let sx = _mm512_add_ps(_mm512_cvtepi32_ps(col), _mm512_maskz_loadu_ps(lm, fx.as_ptr().add(i)));
+                let sy = _mm512_add_ps(_mm512_cvtepi32_ps(row), _mm512_maskz_loadu_ps(lm, fy.as_ptr().add(i)));
+                // Taps::new's range test (NaN fails it); converting only those lanes.
+                let inside = lm
+                    & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sx, minus_one)
+                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sx, wf)
+                    & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sy, minus_one)
+                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(sy, hf);
+                const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+                let (x0f, y0f) = (_mm512_roundscale_ps::<FLOOR>(sx), _mm512_roundscale_ps::<FLOOR>(sy));
+                let (tx, ty) = (_mm512_sub_ps(sx, x0f), _mm512_sub_ps(sy, y0f));
+                let (x0, y0) = (_mm512_maskz_cvttps_epi32(inside, x0f), _mm512_maskz_cvttps_epi32(inside, y0f));
+                let (x1, y1) = (_mm512_add_epi32(x0, one_i), _mm512_add_epi32(y0, one_i));
+                // In range, x0 >= -1 and x0 < w, so only these bounds can fail.
+                let (in_x0, in_x1) = (_mm512_cmpge_epi32_mask(x0, zero_i), _mm512_cmplt_epi32_mask(x1, wi));
+                let (in_y0, in_y1) = (_mm512_cmpge_epi32_mask(y0, zero_i), _mm512_cmplt_epi32_mask(y1, hi));
+                let at = [
+                    inside & in_y0 & in_x0,
+                    inside & in_y0 & in_x1,
+                    inside & in_y1 & in_x0,
+                    inside & in_y1 & in_x1,
+                ];
+                let (ux, uy) = (_mm512_sub_ps(one, tx), _mm512_sub_ps(one, ty));
+                let wts = [_mm512_mul_ps(uy, ux), _mm512_mul_ps(uy, tx), _mm512_mul_ps(ty, ux), _mm512_mul_ps(ty, tx)];
+                let i00 = _mm512_add_epi32(_mm512_mullo_epi32(y0, wi), x0);
+                let i10 = _mm512_add_epi32(i00, wi);
+                let idx = [i00, _mm512_add_epi32(i00, one_i), i10, _mm512_add_epi32(i10, one_i)];
+                let mut bits = _mm512_setzero_si512();
+                for j in 0..4 {
+                    _mm512_mask_storeu_epi32(self.idx[j].as_mut_ptr().add(k).cast(), lm, _mm512_maskz_mov_epi32(at[j], idx[j]));
+                    _mm512_mask_storeu_ps(self.wt[j].as_mut_ptr().add(k), lm, _mm512_maskz_mov_ps(at[j], wts[j]));
+                    bits = _mm512_mask_mov_epi32(bits, at[j], _mm512_or_si512(bits, _mm512_set1_epi32(1 << j)));
+                }
+                _mm512_mask_cvtepi32_storeu_epi8(self.inside.as_mut_ptr().add(k).cast(), lm, bits);
+                // The window of lanes `lanes`, if they have one. Lanes whose sample point is out
+                // of range (or NaN) have no tap inside: they read anything, masked to 0, and the
+                // window is the others'. Lane l's tap row relative to its own pixel row, less
+                // the group's least, is its shift s_l: it reads window rows s_l and s_l + 1. Its
+                // top-left tap's flat index less s_l rows, U_l, is its place in window row 0,
+                // which starts at the least U (flat, so that a group across a row end is one
+                // window). Columns x0 = -1 and x0 + 1 = w read the neighbouring row's pixel,
+                // rows -1 and h stand-ins: those taps are outside and masked to 0 too.
+                let window = |lanes: u16| -> Option<(Group, [u32; 4], __m512i)> {
+                    let m = lanes & inside;
+                    if m == 0 {
+                        return None;
+                    }
+                    let rel = _mm512_sub_epi32(y0, row);
+                    let (rel_min, rel_max) = (_mm512_mask_reduce_min_epi32(m, rel), _mm512_mask_reduce_max_epi32(m, rel));
+                    let shift = _mm512_sub_epi32(rel, _mm512_set1_epi32(rel_min));
+                    let u = _mm512_sub_epi32(i00, _mm512_mullo_epi32(shift, wi));
+                    let (u_min, u_max) = (_mm512_mask_reduce_min_epi32(m, u), _mm512_mask_reduce_max_epi32(m, u));
+                    let window_rows = (rel_max - rel_min + 2) as usize;
+                    // Columns U - U_min and U - U_min + 1 index the 32 loaded.
+                    if u_max - u_min >= 31 || window_rows > 4 || h * w < 32 {
+                        return None;
+                    }
+                    let mut rows_at = [0u32; 4];
+                    for (r, at) in rows_at.iter_mut().enumerate().take(window_rows) {
+                        let start = u_min as i64 + (r * w) as i64;
+                        if start >= 0 && start + 32 <= (h * w) as i64 {
+                            *at = start as u32; // < h * w <= MAX_PLANE
+                        } else if !(start + 32 <= 0 || start >= (h * w) as i64) {
+                            return None; // partly in the plane: its in-plane values are needed
                         }
+                        // Wholly outside: any in-plane row (row 0) stands in, masked.
                     }
+                    let g = Group {
+                        rows: window_rows as u8,
+                        shifted: [
+                            _mm512_mask_cmpeq_epi32_mask(m, shift, one_i),
+                            _mm512_mask_cmpeq_epi32_mask(m, shift, _mm512_set1_epi32(2)),
+                        ],
+                        ..Group::default()
+                    };
+                    Some((g, rows_at, _mm512_maskz_sub_epi32(m, u, _mm512_set1_epi32(u_min))))
+                };
+                // A group across a row end whose two rows' flows differ has no window; its
+                // parts on either row may (else the ends of rows gathered where whole-row
+                // groups had windows).
+                let head = lane_mask(w - i % w) & lm;
+                let parts = match window(lm) {
+                    Some(win) => [(lm, Some(win)), (0, None)],
+                    None if head != lm => [(head, window(head)), (lm & !head, window(lm & !head))],
+                    None => [(lm, None), (0, None)],
+                };
+                for (m, win) in parts.into_iter().filter(|&(m, _)| m != 0) {
+                    let inside = at.map(|a| a & m);
+                    let mut g = Group { start: k as u32, lanes: m, border: inside.iter().any(|&a| a != m), inside, ..Group::default() };
+                    let mut rows_at = [0u32; 4];
+                    if let Some((window_group, window_rows_at, local)) = win {
+                        (g.rows, g.shifted, rows_at) = (window_group.rows, window_group.shifted, window_rows_at);
+                        _mm512_mask_storeu_epi32(self.local.as_mut_ptr().add(k), m, local);
+                    }
+                    self.rows_at.push(rows_at);
                     self.groups.push(g);
                 }
             }
@@ -363,10 +421,10 @@ impl TapRun {
     #[target_feature(enable = "avx512f")]
     unsafe fn sample_avx512(&self, planes: &[f32], count: usize, out: *mut f32, stride: usize) {
         use std::arch::x86_64::*;
-        let (w, plane) = (self.w, self.h * self.w);
+        let plane = self.h * self.w;
         for block in (0..count).step_by(PLANE_BLOCK).map(|q| q..(q + PLANE_BLOCK).min(count)) {
-            for g in &self.groups {
-                let (k, lm) = (g.start as usize, lane_mask(g.lanes as usize));
+            for (g, rows_at) in self.groups.iter().zip(&self.rows_at) {
+                let (k, lm) = (g.start as usize, g.lanes);
                 // SAFETY (whole block): lanes `lm` of entries `k ..` are in the run's arrays and
                 // in each output run; gathered indices are in a plane; a window's rows were
                 // checked against a plane's length when the group was built.
@@ -387,12 +445,12 @@ impl TapRun {
                     }
                     let p0 = _mm512_maskz_loadu_epi32(lm, self.local.as_ptr().add(k));
                     let p1 = _mm512_add_epi32(p0, _mm512_set1_epi32(1));
-                    let border = g.inside.iter().any(|&m| m != lm);
+                    let border = g.border;
                     for q in block.clone() {
-                        let window = planes.as_ptr().add(q * plane + g.base as usize);
+                        let window = planes.as_ptr().add(q * plane);
                         // Row r of the window, its lanes' columns x0 and x0 + 1.
                         let row = |r: usize| {
-                            let at = window.add(r * w);
+                            let at = window.add(rows_at[r] as usize);
                             let (lo, hi) = (_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16)));
                             (_mm512_permutex2var_ps(lo, p0, hi), _mm512_permutex2var_ps(lo, p1, hi))
                         };
@@ -499,7 +557,9 @@ impl LerpRun {
         let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
         let (zero, c_max) = (_mm512_setzero_ps(), _mm512_set1_ps((planes - 1) as f32));
         let (band_i, nan_plane) = (_mm512_set1_epi32(band as i32), _mm512_set1_epi32(planes as i32));
-        let mut max_lo = 0;
+        // The largest index, lane-wise until the end (a reduction per group was a third of
+        // the build).
+        let mut max_lo = _mm512_setzero_si512();
         for p in 0..planes {
             let mut k = 0;
             while k < band {
@@ -518,17 +578,19 @@ impl LerpRun {
                     let lo = _mm512_add_epi32(_mm512_mullo_epi32(c0v, band_i), _mm512_add_epi32(_mm512_set1_epi32(k as i32), iota));
                     _mm512_mask_storeu_epi32(self.lo.as_mut_ptr().add(e).cast(), lm, lo);
                     _mm512_mask_storeu_ps(self.frac.as_mut_ptr().add(e), lm, f);
-                    max_lo = max_lo.max(_mm512_mask_reduce_max_epi32(lm, lo) as usize);
-                    let (dmin, dmax) = (_mm512_mask_reduce_min_epi32(lm, c0v), _mm512_mask_reduce_max_epi32(lm, c0v));
-                    let mut g = Group { start: e as u32, lanes: lanes as u8, ..Group::default() };
-                    if dmax - dmin <= 2 {
-                        let dd = _mm512_sub_epi32(c0v, _mm512_set1_epi32(dmin));
-                        g.rows = (dmax - dmin + 2) as u8;
-                        g.base = (dmin as usize * band + k) as u32;
+                    max_lo = _mm512_mask_max_epi32(max_lo, lm, max_lo, lo);
+                    // The lanes' planes from the least: a window of 2-4 planes when all are
+                    // within 2 of it (compares, not a second reduction).
+                    let dmin = _mm512_mask_reduce_min_epi32(lm, c0v);
+                    let dd = _mm512_sub_epi32(c0v, _mm512_set1_epi32(dmin));
+                    let mut g = Group { start: e as u32, lanes: lm, ..Group::default() };
+                    if _mm512_mask_cmpgt_epi32_mask(lm, dd, _mm512_set1_epi32(2)) == 0 {
                         g.shifted = [
                             _mm512_mask_cmpeq_epi32_mask(lm, dd, _mm512_set1_epi32(1)),
                             _mm512_mask_cmpeq_epi32_mask(lm, dd, _mm512_set1_epi32(2)),
                         ];
+                        g.rows = if g.shifted[1] != 0 { 4 } else if g.shifted[0] != 0 { 3 } else { 2 };
+                        g.base = (dmin as usize * band + k) as u32;
                     }
                     self.groups.push(g);
                 }
@@ -536,7 +598,7 @@ impl LerpRun {
             }
         }
         self.groups_per_plane = self.groups.len() / planes;
-        self.max_lo = max_lo;
+        self.max_lo = _mm512_reduce_max_epi32(max_lo) as usize; // every lo >= 0
     }
 
     /// Plane `p` of the run (`band` entries) interpolated in `values`, into `out`. With
@@ -570,7 +632,7 @@ impl LerpRun {
         let band = self.band;
         let one = _mm512_set1_ps(1.0);
         for g in &self.groups[p * self.groups_per_plane..][..self.groups_per_plane] {
-            let (e, lm) = (g.start as usize, lane_mask(g.lanes as usize));
+            let (e, lm) = (g.start as usize, g.lanes);
             // SAFETY (whole block): lanes `lm` of entries `e ..` are in the run and, less
             // `p * band`, in `out`; the values read are those of the lanes' planes (window
             // rows between their lowest and highest plane + 1), in `values` (the caller's check).
@@ -711,7 +773,7 @@ mod tests {
     #[test]
     fn every_path_gives_the_scalar_bits() {
         let mut rng = Lcg(3);
-        let mut windows = [0usize; 5];
+        let (mut windows, mut straddling, mut split_tails, mut outside) = ([0usize; 5], 0, 0, [0usize; 2]);
         for (h, w) in [(1, 1), (3, 5), (9, 16), (10, 17), (12, 33), (11, 87)] {
             let plane: Vec<f32> = (0..h * w).map(|_| rng.next()).collect();
             for kind in 0..4 {
@@ -744,13 +806,25 @@ mod tests {
                         }
                         assert!(many[want.len()..stride].iter().all(|v| v.is_nan()), "wrote between the runs");
                         run.groups.iter().for_each(|g| windows[g.rows as usize] += 1);
+                        straddling += run.groups.iter().filter(|g| g.rows > 0 && g.start as usize % w + g.lanes.count_ones() as usize > w).count();
+                        // The second part of a group split at a row end (not the first lanes).
+                        split_tails += run.groups.iter().filter(|g| g.rows > 0 && g.lanes & 1 == 0).count();
+                        // Row 0 stands in for row -1 (the next row then starts within row 0)
+                        // and for row h (any later window row at offset 0).
+                        for (g, at) in run.groups.iter().zip(&run.rows_at).filter(|(g, _)| g.rows > 0) {
+                            outside[0] += usize::from(at[0] == 0 && (at[1] as usize) < w);
+                            outside[1] += usize::from(at[1..g.rows as usize].contains(&0));
+                        }
                     }
                 }
             }
         }
-        // The AVX-512 runs above used windows of every size, and gathers.
+        // The AVX-512 runs above used windows of every size, windows across a row end and
+        // groups split there, windows with a row outside the plane, and gathers.
         if Path::detect() == Path::Avx512 {
             assert!(windows.iter().enumerate().all(|(r, &n)| r == 1 || n > 0), "{windows:?}");
+            assert!(straddling > 0 && split_tails > 0, "windows across a row end {straddling}, split there {split_tails}");
+            assert!(outside.iter().all(|&n| n > 0), "windows with rows -1 and h: {outside:?}");
         }
     }
 
@@ -785,7 +859,7 @@ mod tests {
             for (k, (g, s)) in got.iter().zip(&want).enumerate() {
                 assert!(g.to_bits() == s.to_bits() || (g.is_nan() && s.is_nan()), "{path:?} entry {k}: {g} vs {s}");
             }
-            border_windows += run.groups.iter().filter(|g| g.rows > 0 && g.inside.iter().any(|&m| m != lane_mask(g.lanes as usize))).count();
+            border_windows += run.groups.iter().filter(|g| g.rows > 0 && g.border).count();
         }
         if Path::detect() == Path::Avx512 {
             assert!(border_windows > 0, "no border group was read through a window");

@@ -14,9 +14,10 @@
 //! Every kernel takes plain row-major `f32` slices plus the shape of its first input, checks
 //! every length against that shape ([`KernelError`] on a mismatch, never a panic), and writes
 //! into a caller-provided output buffer: nothing is allocated per element (the warps keep
-//! their band buffers per worker thread, reused between calls: about 1 MB per thread for a
-//! DSEC-size CostVolumeWarp). Work is split over planes or bands of rows with rayon (the global
-//! pool, or whatever pool the caller installs). The inner loops have AVX-512 and AVX2 versions,
+//! their band buffers per thread, reused between calls: about 1 MB per thread for a
+//! DSEC-size CostVolumeWarp). Work is split over planes or bands of rows, run by the calling
+//! thread and the other threads of rayon's current pool (the global one, or whatever pool the
+//! caller installs; `parallel`). The inner loops have AVX-512 and AVX2 versions,
 //! chosen at run time, and a portable one; the warps' versions give the same bits (`gather`).
 //!
 //! The runtimes' adapters see shapes of any rank; the functions in [`shapes`] validate those
@@ -43,6 +44,7 @@ mod entropy;
 mod entropy_fusion;
 mod error;
 mod gather;
+mod parallel;
 pub mod shapes;
 mod spatial_warp;
 

@@ -1,11 +1,10 @@
 use std::cell::RefCell;
 
-use rayon::prelude::*;
-
 use crate::gather::{TapRun, MAX_PLANE};
+use crate::parallel::{for_each_task, row_bands};
 use crate::{check_len, element_count, DisjointOut, KernelError};
 
-/// Rows per task.
+/// Rows per task, about (`parallel::row_bands` evens the bands out over the threads).
 const BAND_ROWS: usize = 8;
 
 /// Spatial warping function `W_s` (paper Eq. 1): backward warp of a feature map by a flow.
@@ -42,25 +41,25 @@ pub fn spatial_warp(
     }
     // One task per band of rows of one sample: the taps of each pixel are computed once and
     // applied to all C channels, plane by plane.
-    let bands = h.div_ceil(BAND_ROWS);
+    let bands = row_bands(h, BAND_ROWS);
     let out = DisjointOut::new(out);
-    (0..n * bands)
-        .into_par_iter()
-        .for_each(|task| TAPS.with_borrow_mut(|taps| {
-            let (ni, band) = (task / bands, task % bands);
+    for_each_task(n * bands.len(), |task| {
+        TAPS.with_borrow_mut(|taps| {
+            let (ni, band) = (task / bands.len(), task % bands.len());
             let x_n = &x[ni * c * plane..][..c * plane];
             let (fx, fy) = flow[ni * 2 * plane..][..2 * plane].split_at(plane);
-            let rows = band * BAND_ROWS..((band + 1) * BAND_ROWS).min(h);
+            let rows = bands.rows(band);
             let first = rows.start * w;
             taps.build(h, w, rows, fx, fy);
             // SAFETY: this band of every channel of sample `ni` is this task's and no other's.
             unsafe { taps.sample_planes(x_n, out, ni * c * plane + first, plane) };
-        }));
+        })
+    });
     Ok(())
 }
 
 thread_local! {
-    /// Each worker's taps buffers, kept between calls (a few tens of kB): allocating them per
+    /// Each thread's taps buffers, kept between calls (a few tens of kB): allocating them per
     /// task was a tenth of a small warp's time.
     static TAPS: RefCell<TapRun> = RefCell::default();
 }
