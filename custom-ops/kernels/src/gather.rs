@@ -392,12 +392,16 @@ impl TapRun {
                 };
                 // A group across a row end whose two rows' flows differ has no window; its
                 // parts on either row may (else the ends of rows gathered where whole-row
-                // groups had windows).
+                // groups had windows). Two parts that both gather stay one group.
                 let head = lane_mask(w - i % w) & lm;
+                let whole = |win| [(lm, win), (0, None)];
                 let parts = match window(lm) {
-                    Some(win) => [(lm, Some(win)), (0, None)],
-                    None if head != lm => [(head, window(head)), (lm & !head, window(lm & !head))],
-                    None => [(lm, None), (0, None)],
+                    Some(win) => whole(Some(win)),
+                    None if head != lm => match (window(head), window(lm & !head)) {
+                        (None, None) => whole(None),
+                        (a, b) => [(head, a), (lm & !head, b)],
+                    },
+                    None => whole(None),
                 };
                 for (m, win) in parts.into_iter().filter(|&(m, _)| m != 0) {
                     let inside = at.map(|a| a & m);
