@@ -11,8 +11,8 @@
 //!   lie in a few rows of the plane (or a few disparity planes), so the group reads those with
 //!   contiguous loads and picks each lane's value with a permute (or a masked blend) instead of
 //!   gathering it: a gather costs a load per element, and gathers were 70 % of a warp's time.
-//!   Other groups (sample points outside or NaN, flows that spread a group over more rows, the
-//!   rare window that lies partly outside the plane) gather.
+//!   Other groups (flows that spread a group over more rows or columns, every sample point
+//!   outside or NaN, the rare window that lies partly outside the plane) gather.
 //!
 //! A neighbour outside the plane contributes exactly 0 on every path (masked, not read), so
 //! non-finite values in a plane reach only the samples that read them inside the plane.
@@ -273,8 +273,8 @@ impl TapRun {
     }
 
     /// [`Taps::new`] for sixteen consecutive pixels of the band at a time, plus each group's
-    /// window when every sample point is in range, its taps lie in at most 4 rows of 32 values
-    /// and no window row lies partly outside the plane. Groups cross row ends: 16-pixel groups
+    /// window when the taps of its in-range lanes lie in at most 4 rows of 32 values and no
+    /// window row lies partly outside the plane. Groups cross row ends: 16-pixel groups
     /// of whole rows left a short group at the end of each (11 groups per 162-pixel row, not
     /// 10.1). A window row wholly outside the plane (the rows -1 and `h`) is read from row 0:
     /// every tap there is outside and masked, so the top and bottom rows need not gather.
@@ -355,7 +355,9 @@ impl TapRun {
                 // which starts at the least U (flat, so that a group across a row end is one
                 // window). Columns x0 = -1 and x0 + 1 = w read the neighbouring row's pixel,
                 // rows -1 and h stand-ins: those taps are outside and masked to 0 too.
-                let window = |lanes: u16| -> Option<(Group, [u32; 4], __m512i)> {
+                // Returns its rows, the lanes shifted one and two rows, where each row starts
+                // and the lanes' columns in it.
+                let window = |lanes: u16| -> Option<(u8, [u16; 2], [u32; 4], __m512i)> {
                     let m = lanes & inside;
                     if m == 0 {
                         return None;
@@ -380,15 +382,11 @@ impl TapRun {
                         }
                         // Wholly outside: any in-plane row (row 0) stands in, masked.
                     }
-                    let g = Group {
-                        rows: window_rows as u8,
-                        shifted: [
-                            _mm512_mask_cmpeq_epi32_mask(m, shift, one_i),
-                            _mm512_mask_cmpeq_epi32_mask(m, shift, _mm512_set1_epi32(2)),
-                        ],
-                        ..Group::default()
-                    };
-                    Some((g, rows_at, _mm512_maskz_sub_epi32(m, u, _mm512_set1_epi32(u_min))))
+                    let shifted = [
+                        _mm512_mask_cmpeq_epi32_mask(m, shift, one_i),
+                        _mm512_mask_cmpeq_epi32_mask(m, shift, _mm512_set1_epi32(2)),
+                    ];
+                    Some((window_rows as u8, shifted, rows_at, _mm512_maskz_sub_epi32(m, u, _mm512_set1_epi32(u_min))))
                 };
                 // A group across a row end whose two rows' flows differ has no window; its
                 // parts on either row may (else the ends of rows gathered where whole-row
@@ -407,8 +405,8 @@ impl TapRun {
                     let inside = at.map(|a| a & m);
                     let mut g = Group { start: k as u32, lanes: m, border: inside.iter().any(|&a| a != m), inside, ..Group::default() };
                     let mut rows_at = [0u32; 4];
-                    if let Some((window_group, window_rows_at, local)) = win {
-                        (g.rows, g.shifted, rows_at) = (window_group.rows, window_group.shifted, window_rows_at);
+                    if let Some((rows, shifted, window_rows_at, local)) = win {
+                        (g.rows, g.shifted, rows_at) = (rows, shifted, window_rows_at);
                         _mm512_mask_storeu_epi32(self.local.as_mut_ptr().add(k), m, local);
                     }
                     self.rows_at.push(rows_at);
