@@ -5,12 +5,15 @@
 //! (every channel, and every disparity plane of a cost volume). Three paths, chosen at run
 //! time, give the same bits:
 //! * scalar;
-//! * AVX2: eight-lane gathers;
+//! * AVX2 (with FMA): eight-lane gathers;
 //! * AVX-512: groups of up to 16 consecutive entries of the band (a group of taps may end one
 //!   image row and start the next). Where the flow is smooth (a network's is), a group's values
 //!   lie in a few rows of the plane (or a few disparity planes), so the group reads those with
 //!   contiguous loads and picks each lane's value with a permute (or a masked blend) instead of
 //!   gathering it: a gather costs a load per element, and gathers were 70 % of a warp's time.
+//!   Taps mostly take a *pair window*: their top taps from two loads of 16 values (one run of
+//!   32, or one run per cluster of lanes where the flow's row offset steps inside the group),
+//!   their bottom taps from the same a row further; 4 loads and 4 permutes per plane.
 //!   Other groups (flows that spread a group over more rows or columns, every sample point
 //!   outside or NaN, the rare window that lies partly outside the plane) gather.
 //!
@@ -43,7 +46,7 @@ impl Path {
             if std::is_x86_feature_detected!("avx512f") {
                 return Path::Avx512;
             }
-            if std::is_x86_feature_detected!("avx2") {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                 return Path::Avx2;
             }
         }
@@ -59,8 +62,10 @@ impl Path {
 }
 
 /// How one AVX-512 group of up to [`LANES`] consecutive entries reads its values: from a window
-/// of `rows` rows (rows of 32 plane values for a [`TapRun`], starting at its `rows_at`; disparity
-/// planes of a [`LerpRun`], from `base`), or, with `rows == 0`, by gathering.
+/// of `rows` rows (disparity planes of a [`LerpRun`], from `base`; for a [`TapRun`], with
+/// `rows == 2` a pair window, its `rows_at` the starts of four loads of 16 plane values (top
+/// taps' two, bottom taps' two), with 3 or 4 rows of 32 plane values starting at its
+/// `rows_at`), or, with `rows == 0`, by gathering.
 #[derive(Clone, Copy, Debug, Default)]
 struct Group {
     /// Index of the group's first entry in the run.
@@ -141,7 +146,7 @@ pub(crate) struct TapRun {
     path: Path,
     /// AVX-512 only: the groups, and per entry its lane's column in its group's window.
     groups: Vec<Group>,
-    /// Per group, where in a plane each of its window rows starts.
+    /// Per group, where in a plane each of its loads (pair windows) or window rows starts.
     rows_at: Vec<[u32; 4]>,
     local: Vec<i32>,
 }
@@ -218,7 +223,7 @@ impl TapRun {
                     // SAFETY: as above.
                     let o = unsafe { std::slice::from_raw_parts_mut(out.add(q * stride), len) };
                     match self.path {
-                        // SAFETY: AVX2 was detected on this machine; indices as above.
+                        // SAFETY: AVX2 and FMA were detected on this machine; indices as above.
                         #[cfg(target_arch = "x86_64")]
                         Path::Avx2 => unsafe { self.sample_avx2(p, o) },
                         _ => self.sample_scalar(p, o),
@@ -234,16 +239,19 @@ impl TapRun {
         }
     }
 
-    /// Same sums in the same order as the vector lanes, so all paths give the same bits.
+    /// The same fused multiply-adds in the same order as the vector lanes, so all paths give
+    /// the same bits.
     #[inline(always)]
     fn sample_one(&self, plane: &[f32], k: usize) -> f32 {
         let inside = self.inside[k];
-        let v = |j: usize| if inside & (1 << j) != 0 { plane[self.idx[j][k] as usize] } else { 0.0 } * self.wt[j][k];
-        v(0) + v(1) + v(2) + v(3)
+        let v = |j: usize| if inside & (1 << j) != 0 { plane[self.idx[j][k] as usize] } else { 0.0 };
+        let wt = |j: usize| self.wt[j][k];
+        let s = v(1).mul_add(wt(1), v(0) * wt(0));
+        v(3).mul_add(wt(3), v(2).mul_add(wt(2), s))
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn sample_avx2(&self, plane: &[f32], out: &mut [f32]) {
         use std::arch::x86_64::*;
         let n = out.len();
@@ -257,12 +265,12 @@ impl TapRun {
                     let i = _mm256_loadu_si256(self.idx[j].as_ptr().add(k).cast());
                     let bit = _mm256_set1_epi32(1 << j);
                     let m = _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(inside, bit), bit));
-                    _mm256_mul_ps(
-                        _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), plane.as_ptr(), i, m),
-                        _mm256_loadu_ps(self.wt[j].as_ptr().add(k)),
-                    )
+                    let v = _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), plane.as_ptr(), i, m);
+                    (v, _mm256_loadu_ps(self.wt[j].as_ptr().add(k)))
                 };
-                let s = _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(tap(0), tap(1)), tap(2)), tap(3));
+                let ((v0, w0), (v1, w1), (v2, w2), (v3, w3)) = (tap(0), tap(1), tap(2), tap(3));
+                let s = _mm256_fmadd_ps(v1, w1, _mm256_mul_ps(v0, w0));
+                let s = _mm256_fmadd_ps(v3, w3, _mm256_fmadd_ps(v2, w2, s));
                 _mm256_storeu_ps(out.as_mut_ptr().add(k), s);
             }
             k += 8;
@@ -273,11 +281,13 @@ impl TapRun {
     }
 
     /// [`Taps::new`] for sixteen consecutive pixels of the band at a time, plus each group's
-    /// window when the taps of its in-range lanes lie in at most 4 rows of 32 values and no
-    /// window row lies partly outside the plane. Groups cross row ends: 16-pixel groups
-    /// of whole rows left a short group at the end of each (11 groups per 162-pixel row, not
-    /// 10.1). A window row wholly outside the plane (the rows -1 and `h`) is read from row 0:
-    /// every tap there is outside and masked, so the top and bottom rows need not gather.
+    /// window: a pair window when the in-range lanes' top taps lie in one run of 32 values or
+    /// in two runs of 16 (one per cluster of lanes), else a window of 3 or 4 rows of 32 values
+    /// that holds them, in either case with no load lying partly outside the plane. Groups
+    /// cross row ends: 16-pixel groups of whole rows left a short group at the end of each
+    /// (11 groups per 162-pixel row, not 10.1). A load or window row wholly outside the plane
+    /// (above row 0 or below row `h - 1`) reads values from the plane's start: every tap there
+    /// is outside and masked, so the top and bottom rows need not gather.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn build_avx512(&mut self, rows: Range<usize>, fx: &[f32], fy: &[f32]) {
@@ -357,7 +367,7 @@ impl TapRun {
                 // rows -1 and h stand-ins: those taps are outside and masked to 0 too.
                 // Returns its rows, the lanes shifted one and two rows, where each row starts
                 // and the lanes' columns in it.
-                let window = |lanes: u16| -> Option<(u8, [u16; 2], [u32; 4], __m512i)> {
+                let rows_window = |lanes: u16| -> Option<(u8, [u16; 2], [u32; 4], __m512i)> {
                     let m = lanes & inside;
                     if m == 0 {
                         return None;
@@ -388,6 +398,46 @@ impl TapRun {
                     ];
                     Some((window_rows as u8, shifted, rows_at, _mm512_maskz_sub_epi32(m, u, _mm512_set1_epi32(u_min))))
                 };
+                // The pair window of lanes `lanes`, if they have one: lane l's taps are T_l and
+                // T_l + 1 (top) and those plus w (bottom), T_l its top-left tap's flat index.
+                // The top taps come from two loads of 16 values, at P0 and P1, the bottom ones
+                // from the same a row further: either one run of 32 (every T within 30 of the
+                // least, P1 = P0 + 16), or two runs of 16 that each hold a cluster's taps (the
+                // lanes within 14 of the least T, and the others within 14 of theirs). Where
+                // the flow's row offset steps inside a group (most groups of a smooth flow
+                // that are not on one row), the two clusters are the lanes either side of the
+                // step: 4 loads instead of the 6 and 4 blends of three window rows. A load
+                // wholly outside the plane stands in with values from its start, masked.
+                let pair_window = |lanes: u16| -> Option<(u8, [u16; 2], [u32; 4], __m512i)> {
+                    let m = lanes & inside;
+                    if m == 0 || h * w < LANES {
+                        return None;
+                    }
+                    let (t_min, t_max) = (_mm512_mask_reduce_min_epi32(m, i00), _mm512_mask_reduce_max_epi32(m, i00));
+                    let near = _mm512_sub_epi32(i00, _mm512_set1_epi32(t_min));
+                    let (starts, local) = if t_max - t_min <= 30 {
+                        ([t_min, t_min + 16], near)
+                    } else {
+                        let far = m & !_mm512_mask_cmple_epi32_mask(m, i00, _mm512_set1_epi32(t_min + 14));
+                        let (f_min, f_max) = (_mm512_mask_reduce_min_epi32(far, i00), _mm512_mask_reduce_max_epi32(far, i00));
+                        if f_max - f_min > 14 {
+                            return None;
+                        }
+                        ([t_min, f_min], _mm512_mask_sub_epi32(near, far, i00, _mm512_set1_epi32(f_min - 16)))
+                    };
+                    let mut loads = [0u32; 4];
+                    for (at, start) in loads.iter_mut().zip([starts[0], starts[1], starts[0] + w as i32, starts[1] + w as i32]) {
+                        let start = start as i64;
+                        if start >= 0 && start + LANES as i64 <= (h * w) as i64 {
+                            *at = start as u32; // < h * w <= MAX_PLANE
+                        } else if !(start + LANES as i64 <= 0 || start >= (h * w) as i64) {
+                            return None; // partly in the plane: its in-plane values are needed
+                        }
+                    }
+                    Some((2, [0; 2], loads, _mm512_maskz_mov_epi32(m, local)))
+                };
+                // Two window rows are always a pair window (which holds every such window).
+                let window = |lanes: u16| pair_window(lanes).or_else(|| rows_window(lanes).filter(|win| win.0 > 2));
                 // A group across a row end whose two rows' flows differ has no window; its
                 // parts on either row may (else the ends of rows gathered where whole-row
                 // groups had windows). Two parts that both gather stay one group.
@@ -433,8 +483,8 @@ impl TapRun {
                 unsafe {
                     let wt: [__m512; 4] = std::array::from_fn(|j| _mm512_maskz_loadu_ps(lm, self.wt[j].as_ptr().add(k)));
                     let sum = |v: [__m512; 4]| {
-                        let s = _mm512_add_ps(_mm512_mul_ps(v[0], wt[0]), _mm512_mul_ps(v[1], wt[1]));
-                        _mm512_add_ps(_mm512_add_ps(s, _mm512_mul_ps(v[2], wt[2])), _mm512_mul_ps(v[3], wt[3]))
+                        let s = _mm512_fmadd_ps(v[1], wt[1], _mm512_mul_ps(v[0], wt[0]));
+                        _mm512_fmadd_ps(v[3], wt[3], _mm512_fmadd_ps(v[2], wt[2], s))
                     };
                     if g.rows == 0 {
                         let idx: [__m512i; 4] = std::array::from_fn(|j| _mm512_maskz_loadu_epi32(lm, self.idx[j].as_ptr().add(k).cast()));
@@ -448,6 +498,24 @@ impl TapRun {
                     let p0 = _mm512_maskz_loadu_epi32(lm, self.local.as_ptr().add(k));
                     let p1 = _mm512_add_epi32(p0, _mm512_set1_epi32(1));
                     let border = g.border;
+                    if g.rows == 2 {
+                        for q in block.clone() {
+                            let window = planes.as_ptr().add(q * plane);
+                            let load = |j: usize| _mm512_loadu_ps(window.add(rows_at[j] as usize));
+                            let ((t0, t1), (b0, b1)) = ((load(0), load(1)), (load(2), load(3)));
+                            let mut v = [
+                                _mm512_permutex2var_ps(t0, p0, t1),
+                                _mm512_permutex2var_ps(t0, p1, t1),
+                                _mm512_permutex2var_ps(b0, p0, b1),
+                                _mm512_permutex2var_ps(b0, p1, b1),
+                            ];
+                            if border {
+                                v = std::array::from_fn(|j| _mm512_maskz_mov_ps(g.inside[j], v[j]));
+                            }
+                            _mm512_mask_storeu_ps(out.add(q * stride + k), lm, sum(v));
+                        }
+                        continue;
+                    }
                     for q in block.clone() {
                         let window = planes.as_ptr().add(q * plane);
                         // Row r of the window, its lanes' columns x0 and x0 + 1.
@@ -496,8 +564,8 @@ pub(crate) fn store_fence() {
 
 /// Linear interpolations along an axis of `planes` planes of `band` values each (Eq. 3 along
 /// disparity): entry `(p, k)` has a coordinate `c`, clamped to `[0, planes - 1]` (border), and
-/// is `v(c0) (1 - f) + v(c0 + 1) f` with `c0 = floor(c)`, `f = c - c0`,
-/// `v(q) = values[q * band + k]`. A NaN coordinate reads plane `planes` with weight 0: the
+/// is `v(c0) + f (v(c0 + 1) - v(c0))` (one fused multiply-add) with `c0 = floor(c)`,
+/// `f = c - c0`, `v(q) = values[q * band + k]`. A NaN coordinate reads plane `planes` with weight 0: the
 /// caller's values hold two zero planes after the last (plane `planes` is also the upper
 /// neighbour of the last plane).
 #[derive(Default)]
@@ -632,7 +700,6 @@ impl LerpRun {
     unsafe fn lerp_avx512(&self, p: usize, values: &[f32], out: &mut [f32], stream: bool) {
         use std::arch::x86_64::*;
         let band = self.band;
-        let one = _mm512_set1_ps(1.0);
         for g in &self.groups[p * self.groups_per_plane..][..self.groups_per_plane] {
             let (e, lm) = (g.start as usize, g.lanes);
             // SAFETY (whole block): lanes `lm` of entries `e ..` are in the run and, less
@@ -659,7 +726,7 @@ impl LerpRun {
                     }
                     (a, b)
                 };
-                let o = _mm512_add_ps(_mm512_mul_ps(a, _mm512_sub_ps(one, f)), _mm512_mul_ps(b, f));
+                let o = _mm512_fmadd_ps(f, _mm512_sub_ps(b, a), a);
                 let at = out.as_mut_ptr().add(e - p * band);
                 if stream && lm == !0 && at.align_offset(64) == 0 {
                     _mm512_stream_ps(at, o);
@@ -671,17 +738,17 @@ impl LerpRun {
     }
 }
 
+/// `a + f (b - a)` with one fused multiply-add, as the vector paths compute it.
 #[inline(always)]
 fn lerp(a: f32, b: f32, f: f32) -> f32 {
-    a * (1.0 - f) + b * f
+    f.mul_add(b - a, a)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn lerp_avx2(values: &[f32], lo: &[u32], upper: usize, frac: &[f32], out: &mut [f32]) {
     use std::arch::x86_64::*;
     let n = out.len();
-    let one = _mm256_set1_ps(1.0);
     let mut k = 0;
     while k + 8 <= n {
         // SAFETY (whole block): k + 8 <= n; indices in range (the caller's contract).
@@ -690,7 +757,7 @@ unsafe fn lerp_avx2(values: &[f32], lo: &[u32], upper: usize, frac: &[f32], out:
             let f = _mm256_loadu_ps(frac.as_ptr().add(k));
             let a = _mm256_i32gather_ps::<4>(values.as_ptr(), i);
             let b = _mm256_i32gather_ps::<4>(values.as_ptr().add(upper), i);
-            let o = _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f));
+            let o = _mm256_fmadd_ps(f, _mm256_sub_ps(b, a), a);
             _mm256_storeu_ps(out.as_mut_ptr().add(k), o);
         }
         k += 8;
@@ -775,7 +842,8 @@ mod tests {
     #[test]
     fn every_path_gives_the_scalar_bits() {
         let mut rng = Lcg(3);
-        let (mut windows, mut straddling, mut split_tails, mut outside) = ([0usize; 5], 0, 0, [0usize; 2]);
+        let (mut windows, mut straddling, mut split_tails, mut outside) = ([0usize; 5], 0, 0, [0usize; 4]);
+        let mut two_runs = 0;
         for (h, w) in [(1, 1), (3, 5), (9, 16), (10, 17), (12, 33), (11, 87)] {
             let plane: Vec<f32> = (0..h * w).map(|_| rng.next()).collect();
             for kind in 0..4 {
@@ -811,22 +879,34 @@ mod tests {
                         straddling += run.groups.iter().filter(|g| g.rows > 0 && g.start as usize % w + g.lanes.count_ones() as usize > w).count();
                         // The second part of a group split at a row end (not the first lanes).
                         split_tails += run.groups.iter().filter(|g| g.rows > 0 && g.lanes & 1 == 0).count();
-                        // Row 0 stands in for row -1 (the next row then starts within row 0)
-                        // and for row h (any later window row at offset 0).
-                        for (g, at) in run.groups.iter().zip(&run.rows_at).filter(|(g, _)| g.rows > 0) {
-                            outside[0] += usize::from(at[0] == 0 && (at[1] as usize) < w);
-                            outside[1] += usize::from(at[1..g.rows as usize].contains(&0));
+                        // Pair windows whose two runs of 16 are apart (two clusters of lanes).
+                        let pairs = || run.groups.iter().zip(&run.rows_at).filter(|(g, _)| g.rows == 2);
+                        two_runs += pairs().filter(|(_, at)| at[1] != at[0] + 16).count();
+                        // Values from offset 0 stand in for loads wholly outside the plane: the
+                        // top taps' above row 0 (the bottom ones then not a row further) and
+                        // the bottom taps' below row h - 1 (the top ones then not at offset 0).
+                        for (_, at) in pairs() {
+                            outside[0] += usize::from(at[0] == 0 && at[2] as usize != w);
+                            outside[1] += usize::from(at[2] == 0 && at[0] != 0);
+                        }
+                        // Likewise for window rows -1 (the next row then starts within row 0)
+                        // and h (any later window row at offset 0).
+                        for (g, at) in run.groups.iter().zip(&run.rows_at).filter(|(g, _)| g.rows > 2) {
+                            outside[2] += usize::from(at[0] == 0 && (at[1] as usize) < w);
+                            outside[3] += usize::from(at[1..g.rows as usize].contains(&0));
                         }
                     }
                 }
             }
         }
-        // The AVX-512 runs above used windows of every size, windows across a row end and
-        // groups split there, windows with a row outside the plane, and gathers.
+        // The AVX-512 runs above used pair windows of one and two runs, windows of 3 and 4
+        // rows, windows across a row end and groups split there, windows with loads or rows
+        // outside the plane, and gathers.
         if Path::detect() == Path::Avx512 {
             assert!(windows.iter().enumerate().all(|(r, &n)| r == 1 || n > 0), "{windows:?}");
+            assert!(two_runs > 0 && two_runs < windows[2], "pair windows of two runs: {two_runs} of {}", windows[2]);
             assert!(straddling > 0 && split_tails > 0, "windows across a row end {straddling}, split there {split_tails}");
-            assert!(outside.iter().all(|&n| n > 0), "windows with rows -1 and h: {outside:?}");
+            assert!(outside.iter().all(|&n| n > 0), "windows with loads or rows outside the plane: {outside:?}");
         }
     }
 
