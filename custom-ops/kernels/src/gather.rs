@@ -700,7 +700,27 @@ impl LerpRun {
     unsafe fn lerp_avx512(&self, p: usize, values: &[f32], out: &mut [f32], stream: bool) {
         use std::arch::x86_64::*;
         let band = self.band;
-        for g in &self.groups[p * self.groups_per_plane..][..self.groups_per_plane] {
+        let groups = &self.groups[p * self.groups_per_plane..][..self.groups_per_plane];
+        // With streaming stores, the groups that are not whole aligned lines (the first and
+        // last of a plane, whose lines the neighbouring bands share) are stored last: a regular
+        // store to a line not in cache waits for it, and as stores retire in order, every
+        // streaming store behind it waits too (6 % of DSEC CostVolumeWarp). Their lines are
+        // fetched for writing first, so they have arrived by then.
+        let whole = |at: *mut f32, lm: u16| lm == !0 && at.align_offset(64) == 0;
+        let mut last: [(*mut f32, u16, __m512); 2] = [(std::ptr::null_mut(), 0, _mm512_setzero_ps()); 2];
+        let mut held = 0;
+        if stream {
+            for g in [groups.first(), groups.last()].into_iter().flatten() {
+                // SAFETY: entry `g.start` is in the run and, less `p * band`, in `out`.
+                let at = unsafe { out.as_mut_ptr().add(g.start as usize - p * band) };
+                if !whole(at, g.lanes) {
+                    // SAFETY: a prefetch reads nothing architecturally (a no-op on CPUs
+                    // without PREFETCHW, which predate AVX-512).
+                    unsafe { std::arch::asm!("prefetchw [{0}]", in(reg) at, options(nostack, preserves_flags, readonly)) };
+                }
+            }
+        }
+        for g in groups {
             let (e, lm) = (g.start as usize, g.lanes);
             // SAFETY (whole block): lanes `lm` of entries `e ..` are in the run and, less
             // `p * band`, in `out`; the values read are those of the lanes' planes (window
@@ -728,12 +748,19 @@ impl LerpRun {
                 };
                 let o = _mm512_fmadd_ps(f, _mm512_sub_ps(b, a), a);
                 let at = out.as_mut_ptr().add(e - p * band);
-                if stream && lm == !0 && at.align_offset(64) == 0 {
+                if stream && whole(at, lm) {
                     _mm512_stream_ps(at, o);
+                } else if stream && held < last.len() {
+                    last[held] = (at, lm, o);
+                    held += 1;
                 } else {
                     _mm512_mask_storeu_ps(at, lm, o);
                 }
             }
+        }
+        for &(at, lm, o) in &last[..held] {
+            // SAFETY: as when it was computed above.
+            unsafe { _mm512_mask_storeu_ps(at, lm, o) };
         }
     }
 }
