@@ -377,9 +377,9 @@ impl TapRun {
                     let shift = _mm512_sub_epi32(rel, _mm512_set1_epi32(rel_min));
                     let u = _mm512_sub_epi32(i00, _mm512_mullo_epi32(shift, wi));
                     let (u_min, u_max) = (_mm512_mask_reduce_min_epi32(m, u), _mm512_mask_reduce_max_epi32(m, u));
-                    let window_rows = (rel_max - rel_min + 2) as usize;
+                    let window_rows = (rel_max as i64 - rel_min as i64 + 2) as usize;
                     // Columns U - U_min and U - U_min + 1 index the 32 loaded.
-                    if u_max - u_min >= 31 || window_rows > 4 || h * w < 32 {
+                    if u_max as i64 - u_min as i64 >= 31 || window_rows > 4 || h * w < 32 {
                         return None;
                     }
                     let mut rows_at = [0u32; 4];
@@ -413,21 +413,24 @@ impl TapRun {
                     if m == 0 || h * w < LANES {
                         return None;
                     }
+                    // Flat indices lie in [-w - 1, h * w), which fits i32 but not their spans:
+                    // the scalar arithmetic is i64.
                     let (t_min, t_max) = (_mm512_mask_reduce_min_epi32(m, i00), _mm512_mask_reduce_max_epi32(m, i00));
                     let near = _mm512_sub_epi32(i00, _mm512_set1_epi32(t_min));
-                    let (starts, local) = if t_max - t_min <= 30 {
-                        ([t_min, t_min + 16], near)
+                    let (starts, local) = if t_max as i64 - t_min as i64 <= 30 {
+                        ([t_min as i64, t_min as i64 + 16], near)
                     } else {
+                        // t_max > t_min + 30, so the sum fits i32; the lane at t_max is far.
                         let far = m & !_mm512_mask_cmple_epi32_mask(m, i00, _mm512_set1_epi32(t_min + 14));
                         let (f_min, f_max) = (_mm512_mask_reduce_min_epi32(far, i00), _mm512_mask_reduce_max_epi32(far, i00));
-                        if f_max - f_min > 14 {
+                        if f_max as i64 - f_min as i64 > 14 {
                             return None;
                         }
-                        ([t_min, f_min], _mm512_mask_sub_epi32(near, far, i00, _mm512_set1_epi32(f_min - 16)))
+                        // f_min > t_min + 14 >= -w + 13: no overflow.
+                        ([t_min as i64, f_min as i64], _mm512_mask_sub_epi32(near, far, i00, _mm512_set1_epi32(f_min - 16)))
                     };
                     let mut loads = [0u32; 4];
-                    for (at, start) in loads.iter_mut().zip([starts[0], starts[1], starts[0] + w as i32, starts[1] + w as i32]) {
-                        let start = start as i64;
+                    for (at, start) in loads.iter_mut().zip([starts[0], starts[1], starts[0] + w as i64, starts[1] + w as i64]) {
                         if start >= 0 && start + LANES as i64 <= (h * w) as i64 {
                             *at = start as u32; // < h * w <= MAX_PLANE
                         } else if !(start + LANES as i64 <= 0 || start >= (h * w) as i64) {
