@@ -86,11 +86,10 @@ pub(crate) fn for_each_task(tasks: usize, task: impl Fn(usize) + Sync) {
     }
 }
 
-/// `h` rows cut into bands of about `rows` rows (fewer than `2 rows` but for one band, at most
-/// `2 rows` with the rounding), as many bands as a
-/// multiple of the current pool's threads when there are enough rows: 15 bands of 8 rows on 2
-/// threads left one thread a band behind (7 % of a DSEC CostVolumeWarp). Band `b` is rows
-/// `b h / n .. (b + 1) h / n` of `n = bands.len()`.
+/// `h` rows cut into bands of about `rows` rows (at most `2 rows` with the rounding), as many
+/// bands as a multiple of the current pool's threads when there are enough rows: 15 bands of 8
+/// rows on 2 threads left one thread a band behind (7 % of a DSEC CostVolumeWarp). Band `b` is
+/// rows `b h / n .. (b + 1) h / n` of `n = bands.len()`.
 pub(crate) fn row_bands(h: usize, rows: usize) -> RowBands {
     let threads = rayon::current_num_threads().max(1);
     let mut n = (h / rows.max(1)).max(1);
