@@ -66,7 +66,7 @@ def test_spatial_warp_far_outside_is_zero():
 
 
 def naive_cost_volume_warp(cost: np.ndarray, sf: np.ndarray) -> np.ndarray:
-    """DESIGN.md's CostVolumeWarp written as loops (independent of the torch implementation)."""
+    """docs/spec.md's CostVolumeWarp written as loops (independent of the torch implementation)."""
     n, c, d_, h_, w_ = cost.shape
     out = np.zeros_like(cost)
     for b in range(n):

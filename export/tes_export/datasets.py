@@ -119,7 +119,7 @@ class DsecFrames(_RecordedFrames):
 
 
 class MvsecFrames(_RecordedFrames):
-    """One MVSEC indoor_flying sequence (``*_data.hdf5`` + ``*_gt.hdf5``), frames of DESIGN.md."""
+    """One MVSEC indoor_flying sequence (``*_data.hdf5`` + ``*_gt.hdf5``), frames of docs/spec.md section 6."""
 
     def __init__(self, data, gt, bins: int, frames):
         try:

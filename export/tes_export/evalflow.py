@@ -4,7 +4,7 @@ The paper has no ground truth for the stereoscopic flow, so it never measured it
 generator has it (``synthetic/ground_truth.h5`` ``stereo_flow``). For each 4-frame clip (state
 reset at the clip's start, as in training and the paper's test protocol) the last frame gives:
 
-- disparity metrics (DESIGN.md "Metrics", MVSEC style): mean disparity error (px) and 1PA
+- disparity metrics (docs/spec.md section 7, MVSEC style): mean disparity error (px) and 1PA
   (% of pixels with |error| <= 1 px), over pixels with ground truth below the max disparity;
 - stereoscopic-flow end-point errors, in 1/4-resolution pixels (the flow's own unit, x4 for
   full-resolution pixels), over every 1/4-resolution cell of the image (the synthetic scenes have

@@ -1,7 +1,7 @@
 """The four `tes` operators: torch reference implementations and their ONNX export.
 
-Each operator is written once, here, with the exact semantics of DESIGN.md ("Operator
-semantics"). They are differentiable (training uses them directly). During `torch.onnx.export`
+Each operator is written once, here, with the exact semantics of docs/spec.md (section 2, "The
+operators"). They are differentiable (training uses them directly). During `torch.onnx.export`
 (``dynamo=False``) each call goes through an ``autograd.Function`` whose ``symbolic`` emits
 either one ``tes``-domain node (``export_mode("tes")``) or the same computation lowered to
 standard ONNX ops (``export_mode("standard")``).

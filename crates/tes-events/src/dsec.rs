@@ -17,7 +17,7 @@ pub const DSEC_SIZE: SensorSize = SensorSize { height: 480, width: 640 };
 /// How a DSEC sequence is read.
 #[derive(Debug, Clone)]
 pub struct DsecOptions {
-    /// Window length (DESIGN.md: 50 ms).
+    /// Window length (docs/spec.md: 50 ms).
     pub window_us: i64,
     /// Which windows to yield around the target times (ground truth or test rows).
     pub schedule: Schedule,

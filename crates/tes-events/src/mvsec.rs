@@ -1,4 +1,4 @@
-//! MVSEC hdf5 (DESIGN.md "Datasets"): `davis/{left,right}/events` `Nx4` float64 `[x, y, t(s), p]`,
+//! MVSEC hdf5 (docs/spec.md section 6): `davis/{left,right}/events` `Nx4` float64 `[x, y, t(s), p]`,
 //! depth `davis/left/depth_image_rect` (m, NaN invalid) with `depth_image_rect_ts` (s).
 //! Windows end at the depth timestamps; ground truth is `19.941772 / depth`.
 

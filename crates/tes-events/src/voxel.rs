@@ -1,4 +1,4 @@
-//! The event voxel grid E_t (Zhu et al. 2019, as the paper uses it; DESIGN.md "Voxel grid").
+//! The event voxel grid E_t (Zhu et al. 2019, as the paper uses it; docs/spec.md section 4).
 //!
 //! Each event `(x, y, t, p)` of the window `[t0, t1)` adds `p` with trilinear weights over
 //! (bin, y, x) at `t* = (B-1)(t - t0)/(t1 - t0)`; neighbours outside the grid receive nothing.
@@ -29,7 +29,7 @@ pub struct VoxelGrid {
 
 impl VoxelGrid {
     /// Copy into `out` of shape `[bins, padded_height, padded_width]`, zeros at the bottom and
-    /// right (the network's padding, DESIGN.md "Shapes").
+    /// right (the network's padding, docs/spec.md section 5).
     pub fn write_padded(&self, out: &mut [f32], padded_height: usize, padded_width: usize) -> Result<()> {
         if padded_height < self.height || padded_width < self.width {
             return Err(EventsError::InvalidArgument(format!(

@@ -1,4 +1,4 @@
-//! Disparity metrics of DESIGN.md "Metrics".
+//! Disparity metrics of docs/spec.md section 7.
 //!
 //! - DSEC: 1PE, 2PE (% of pixels with |err| > 1, > 2 px), MAE, RMSE.
 //! - MVSEC: mean and median depth error (cm), mean disparity error (px), 1PA (% with

@@ -1,6 +1,6 @@
 //! Rust kernels of the four TES operators (domain `tes`, version 1).
 //!
-//! The semantics are those of `DESIGN.md` ("Operator semantics"); each kernel's doc comment
+//! The semantics are those of `docs/spec.md` (section 2); each kernel's doc comment
 //! gives the paper equation it implements (Cho, Kang, Yoon, ECCV 2024, "Temporal Event Stereo
 //! via Joint Learning with Stereoscopic Flow").
 //!

@@ -1,7 +1,7 @@
 //! Shape checks shared by every runtime adapter.
 //!
 //! Runtimes hand over shapes of any rank as `i64` (ONNX Runtime) or `usize` (tract, converted
-//! by the caller); these functions check them against the operator contract of `DESIGN.md` and
+//! by the caller); these functions check them against the operator contract of `docs/spec.md` and
 //! return the concrete shape the kernel is called with. The output shape of each operator is the
 //! shape of its first input, except [`entropy_output`].
 

@@ -1,4 +1,4 @@
-"""MVSEC hdf5 (DESIGN.md "Datasets"), numpy + h5py. Mirrors ``tes_events::mvsec`` (Rust).
+"""MVSEC hdf5 (docs/spec.md section 6), numpy + h5py. Mirrors ``tes_events::mvsec`` (Rust).
 
 ``davis/{left,right}/events`` Nx4 float64 [x, y, t (s), p]; depth ``davis/left/depth_image_rect``
 (m, NaN invalid) with ``depth_image_rect_ts`` (s); disparity = 19.941772 / depth. Windows are
@@ -16,7 +16,7 @@ from .voxel import voxel_grid
 HEIGHT, WIDTH = 260, 346
 FOCAL_BASELINE = 19.941772
 
-# (first, end) depth frames used, DESIGN.md: indoor_flying 1-3, test / train ranges (end exclusive).
+# (first, end) depth frames used, docs/spec.md section 6: indoor_flying 1-3, test / train ranges (end exclusive).
 FRAMES = {
     1: {"test": (140, 1201), "train": (80, 1260)},
     2: {"test": (120, 1421), "train": (160, 1580)},

@@ -1,4 +1,4 @@
-"""The event voxel grid E_t (Zhu et al. 2019, as the paper uses it; DESIGN.md "Voxel grid").
+"""The event voxel grid E_t (Zhu et al. 2019, as the paper uses it; docs/spec.md section 4).
 
 Each event (x, y, t, p) of the window [t0, t1) adds p (-1/+1) with trilinear weights over
 (bin, y, x) at t* = (B-1)(t - t0)/(t1 - t0); neighbours outside the grid receive nothing. The
@@ -91,7 +91,7 @@ def voxel_grid(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int)
 
 
 def pad(grid: np.ndarray, padded_height: int, padded_width: int) -> np.ndarray:
-    """Zeros at the bottom and right up to the network's padded size (DESIGN.md "Shapes")."""
+    """Zeros at the bottom and right up to the network's padded size (docs/spec.md section 5)."""
     b, h, w = grid.shape
     if padded_height < h or padded_width < w:
         raise ValueError(f"padded size {padded_height}x{padded_width} smaller than {h}x{w}")

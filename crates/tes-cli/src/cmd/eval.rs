@@ -1,4 +1,4 @@
-//! `tes eval`: DESIGN.md metrics of predicted against ground-truth disparity, and the DSEC
+//! `tes eval`: the metrics of docs/spec.md of predicted against ground-truth disparity, and the DSEC
 //! benchmark-submission checker (docs/events.md).
 
 use std::path::PathBuf;
