@@ -1,5 +1,5 @@
 //! Test package: the exporter's small MVSEC step (`--size 72x96`, random golden weights),
-//! converted with `tes_model::convert`. Exported once per exporter source and cached under
+//! converted with `tes_model::convert`. Exported once per exporter tree (code and configs) and cached under
 //! target/ (`CARGO_TARGET_TMPDIR`); `TES_TEST_PACKAGE` names a ready package instead.
 //! The exporter runs with `TES_PYTHON`, else the workspace's `.venv/bin/python`, else `python3`.
 
@@ -24,16 +24,31 @@ pub fn python() -> PathBuf {
     }
 }
 
+/// A cache key over every input that shapes the exported package: the whole exporter tree
+/// (Python modules at any depth, the network configs, any other data file it reads) and its
+/// `pyproject.toml`, by relative path and content.
 fn source_hash() -> String {
     use std::hash::{Hash, Hasher};
-    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("export/tes_export"))
-        .unwrap()
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "py"))
-        .collect();
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap().filter_map(|e| e.ok()) {
+            let p = e.path();
+            let name = e.file_name();
+            if p.is_dir() {
+                if name != "__pycache__" {
+                    walk(&p, out);
+                }
+            } else if !p.extension().is_some_and(|x| x == "pyc") {
+                out.push(p);
+            }
+        }
+    }
+    let export = root().join("export");
+    let mut files = vec![export.join("pyproject.toml")];
+    walk(&export.join("tes_export"), &mut files);
     files.sort();
     let mut h = std::collections::hash_map::DefaultHasher::new();
     for f in files {
+        f.strip_prefix(&export).unwrap().hash(&mut h);
         std::fs::read(&f).unwrap().hash(&mut h);
     }
     format!("{:016x}", h.finish())
