@@ -8,6 +8,7 @@ ground_truth.h5; hand-made densification cases.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -240,3 +241,48 @@ def test_epoch_batches_split_clips_between_ranks():
     assert train.epoch_batches(10, 2, 0, 0, 0, 2) == b0  # the order is a function of (seed, epoch)
     assert train.epoch_batches(10, 2, 0, 1, 0, 2) != b0
     assert sorted(sum(train.epoch_batches(10, 2, 0, 0, 0, 1), [])) == list(range(10))
+
+
+def test_cosine_schedule_by_hand():
+    s = settings_stub = train.TrainSettings(config=None, size=SIZE, out=Path("."), lr=1e-3, lr_schedule="cosine",
+                                            warmup_steps=10, lr_floor=0.1)
+    assert train.learning_rate(s, 0, 110) == pytest.approx(1e-4)  # warmup: (step + 1) / 10
+    assert train.learning_rate(s, 9, 110) == pytest.approx(1e-3)
+    assert train.learning_rate(s, 10, 110) == pytest.approx(1e-3)
+    assert train.learning_rate(s, 60, 110) == pytest.approx(1e-4 + 0.9e-3 * 0.5)  # half way: cos = 0
+    assert train.learning_rate(s, 110, 110) == pytest.approx(1e-4)
+    # A time budget moves the decay on when time runs faster than steps.
+    timed = dataclasses.replace(settings_stub, time_budget_s=100.0)
+    assert train.learning_rate(timed, 10, 10_000, elapsed_s=50.0) == pytest.approx(1e-4 + 0.9e-3 * 0.5)
+    assert train.learning_rate(timed, 10, 10_000, elapsed_s=500.0) == pytest.approx(1e-4)
+    const = dataclasses.replace(settings_stub, lr_schedule="constant")
+    assert train.learning_rate(const, 5, 10) == 1e-3
+
+
+def test_polarity_flip_negates_voxels_and_events(tiny):
+    plain = dataset(tiny)
+    flip = ClipDataset(open_sources("synthetic", tiny["data"], 3), SIZE, train=True, polarity_flip=True)
+    flipped = [i for i in range(len(flip)) if flip._flipped(i)]
+    assert 0 < len(flipped) < len(flip)
+    for i in (flipped[0], next(i for i in range(len(flip)) if not flip._flipped(i))):
+        a, b = plain[i], flip[i]
+        sign = -1.0 if flip._flipped(i) else 1.0
+        torch.testing.assert_close(b["voxel_left"], sign * a["voxel_left"], rtol=0, atol=0)
+        torch.testing.assert_close(b["voxel_right"], sign * a["voxel_right"], rtol=0, atol=0)
+        torch.testing.assert_close(b["events_left"][:, 3], sign * a["events_left"][:, 3], rtol=0, atol=0)
+        torch.testing.assert_close(b["disparity"], a["disparity"], rtol=0, atol=0)
+    # Evaluation datasets never flip.
+    assert not ClipDataset(open_sources("synthetic", tiny["data"], 3), SIZE, train=False, polarity_flip=True)._flipped(0)
+
+
+def test_time_budget_and_initial_weights(tiny, tmp_path):
+    first = train.run_training(settings(tiny, tmp_path / "a", steps=2), dataset(tiny), log=lambda m: None)
+    save = tmp_path / "init.safetensors"
+    train.save_weights_atomic(first, save)
+    # A zero budget stops before the first step: the weights are the initial ones, unchanged.
+    net = train.run_training(settings(tiny, tmp_path / "b", steps=5, time_budget_s=0.0, init_weights=save),
+                             dataset(tiny), log=lambda m: None)
+    for k, v in first.state_dict().items():
+        torch.testing.assert_close(net.state_dict()[k], v, rtol=0, atol=0)
+    info = json.loads((tmp_path / "b" / "train.json").read_text())
+    assert info["steps"] == 0 and info["time_budget_s"] == 0.0 and info["init_weights"] == str(save)

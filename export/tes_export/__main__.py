@@ -8,6 +8,7 @@ COMMANDS = {
     "flops": ("tes_export.flops", "parameters and multiply-adds per frame"),
     "synth": ("tes_export.synth", "generate synthetic stereo event sequences (DSEC layout)"),
     "train": ("tes_export.train", "train TES (4-frame clips, stereo + flow losses)"),
+    "evaluate": ("tes_export.evaluate", "disparity on the held-out scene families, with constant and single-frame baselines"),
     "evalflow": ("tes_export.evalflow", "stereoscopic-flow end-point error against synthetic ground truth"),
     "ablation": ("tes_export.ablation", "train and evaluate the ablation table on synthetic data"),
 }

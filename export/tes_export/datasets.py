@@ -183,11 +183,13 @@ class ClipDataset(torch.utils.data.Dataset):
     ``events_right`` [M,4] of the last frame (x, y shifted by the crop), ``stereo_flow`` [4,H/4,W/4]
     of the last frame and ``flow_valid`` [H/4,W/4] (synthetic only), ``index``.
     ``stride``: frames between the first frames of two clips. ``train``: random crops, seeded by
-    ``(seed, epoch, index)`` so a resumed run sees the same crops.
+    ``(seed, epoch, index)`` so a resumed run sees the same crops. ``polarity_flip`` (training
+    only): with probability 1/2, from the same seed, the clip's polarities are negated (voxel
+    grids and event polarities; the normalised grid of negated events is the negated grid).
     """
 
     def __init__(self, sources: list, size: tuple[int, int], clip_len: int = CLIP_LEN, stride: int = 1,
-                 train: bool = True, seed: int = 0, max_events: int = 100_000):
+                 train: bool = True, seed: int = 0, max_events: int = 100_000, polarity_flip: bool = False):
         if clip_len < 1:
             raise DatasetError("clip length must be at least 1")
         h, w = size
@@ -195,6 +197,7 @@ class ClipDataset(torch.utils.data.Dataset):
             raise DatasetError(f"size {h}x{w}: must be multiples of 4")
         self.sources, self.size, self.clip_len = sources, (h, w), clip_len
         self.train, self.seed, self.max_events, self.epoch = train, seed, max_events, 0
+        self.polarity_flip = bool(polarity_flip and train)
         self.items = [(s, i) for s, src in enumerate(sources) for i in range(0, len(src) - clip_len + 1, stride)]
         if not self.items:
             raise DatasetError(f"no clip of {clip_len} frames in {len(sources)} sequence(s)")
@@ -213,6 +216,10 @@ class ClipDataset(torch.utils.data.Dataset):
         oy = int(rng.integers(0, (src_h - h) // 4 + 1)) * 4 if src_h > h else 0
         ox = int(rng.integers(0, (src_w - w) // 4 + 1)) * 4 if src_w > w else 0
         return oy, ox
+
+    def _flipped(self, idx: int) -> bool:
+        # Its own stream, so turning the flip on leaves the crops as they were.
+        return self.polarity_flip and bool(np.random.default_rng([self.seed, self.epoch, idx, 1]).random() < 0.5)
 
     def _crop(self, a: np.ndarray, oy: int, ox: int, h: int, w: int) -> np.ndarray:
         """Crop the last two axes at (oy, ox) to h x w, zero-padding bottom/right."""
@@ -247,6 +254,11 @@ class ClipDataset(torch.utils.data.Dataset):
             "events_right": torch.from_numpy(self._events(frames[-1]["events_right"], oy, ox, idx)),
             "index": idx,
         }
+        if self._flipped(idx):
+            for k in ("voxel_left", "voxel_right"):
+                item[k] = -item[k]
+            for k in ("events_left", "events_right"):
+                item[k][:, 3] = -item[k][:, 3]
         if "stereo_flow" in frames[-1]:
             sf = frames[-1]["stereo_flow"]
             item["stereo_flow"] = torch.from_numpy(self._crop(sf, oy // 4, ox // 4, h // 4, w // 4))

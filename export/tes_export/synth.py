@@ -83,6 +83,8 @@ class SynthConfig:
     contrast_sigma: float = 0.03  # per-pixel threshold mismatch (std)
     refractory_us: int = 500
     noise_rate_hz: float = 0.2  # background events per pixel per second
+    hot_pixel_fraction: float = 0.0  # share of pixels that fire on their own (hot pixels)
+    hot_pixel_rate_hz: float = 20.0  # events per second of each hot pixel
     supersample: int = 1  # rays per pixel side when rendering intensity (anti-aliasing)
     t_offset_us: int = 1_000_000  # DSEC t_offset: the clock value of event time 0
 
@@ -134,6 +136,9 @@ class SynthConfig:
             raise bad(f"contrast sigma {self.contrast_sigma}: expected within [0, contrast / 3]")
         if self.refractory_us < 0 or self.noise_rate_hz < 0:
             raise bad("refractory period and noise rate must be non-negative")
+        if not (0.0 <= self.hot_pixel_fraction <= 0.05) or self.hot_pixel_rate_hz < 0:
+            raise bad(f"hot pixels: fraction {self.hot_pixel_fraction} must be within [0, 0.05], "
+                      f"rate {self.hot_pixel_rate_hz} Hz non-negative")
         if not (1 <= self.supersample <= 4):
             raise bad(f"supersample {self.supersample}: expected 1 to 4")
         if self.t_offset_us < 0:
@@ -169,10 +174,13 @@ class StereoCamera:
 
 @dataclasses.dataclass(frozen=True)
 class Primitive:
-    """A textured planar patch: points ``origin + u * axis_u + v * axis_v`` with (u, v) in its shape.
+    """A textured surface.
 
     ``shape`` is ``"plane"`` (unbounded), ``"rect"`` (|u| <= half_u, |v| <= half_v) or ``"disc"``
-    (u^2 + v^2 <= half_u^2). The texture is sampled at ``(u, v) / texel_m`` texels, periodically.
+    (u^2 + v^2 <= half_u^2): points ``origin + u * axis_u + v * axis_v``; or ``"sphere"``: centre
+    ``origin``, radius ``half_u``, its point ``p`` textured at ``u = axis_u . (p - origin)``,
+    ``v = axis_v . (p - origin)`` (a parallel projection). The texture is sampled at
+    ``(u, v) / texel_m`` texels, periodically.
     """
 
     shape: str
@@ -391,9 +399,14 @@ class CastResult:
 
 
 def _corners(prim: Primitive) -> np.ndarray | None:
-    """World corners bounding a bounded patch (a disc's bounding square), None for a plane."""
+    """World corners bounding a bounded patch (a disc's bounding square, a sphere's bounding
+    cube), None for a plane."""
     if prim.shape == "plane":
         return None
+    if prim.shape == "sphere":
+        r, n = prim.half_u, prim.normal
+        return np.array([prim.origin + r * (su * prim.axis_u + sv * prim.axis_v + sn * n)
+                         for su in (-1, 1) for sv in (-1, 1) for sn in (-1, 1)])
     return np.array([prim.origin + su * prim.half_u * prim.axis_u + sv * prim.half_v * prim.axis_v
                      for su in (-1, 1) for sv in (-1, 1)])
 
@@ -408,7 +421,7 @@ def _bbox(prim: Primitive, cam: StereoCamera, rotation: np.ndarray, centre: np.n
     corners = _corners(prim)
     if corners is None:
         return full
-    local = np.einsum("tji,tkj->tki", rotation, corners[None] - centre[:, None, :])  # [T, 4, 3]
+    local = np.einsum("tji,tkj->tki", rotation, corners[None] - centre[:, None, :])  # [T, K, 3]
     if (local[..., 2] <= _NEAR_CLIP_M).any():
         return full
     px = cam.focal * local[..., 0] / local[..., 2] + cam.cx
@@ -420,20 +433,30 @@ def _bbox(prim: Primitive, cam: StereoCamera, rotation: np.ndarray, centre: np.n
     return slice(y0, y1), slice(x0, x1)
 
 
-def _intersect(prim: Primitive, rotation: np.ndarray, centre: np.ndarray, dot, dtype):
-    """Ray parameter s (= camera depth) and in-plane (u, v) of the rays given by ``dot``.
+def _intersect(prim: Primitive, rotation: np.ndarray, centre: np.ndarray, dot, dtype, norm2=None):
+    """Ray parameter s (= camera depth) and surface (u, v) of the rays given by ``dot``.
 
     ``dot(vec_cam)`` evaluates ``vec_cam . d`` for each ray d = ((x-cx)/f, (y-cy)/f, 1); with
     the plane n . X = n . origin: s = n . (origin - c) / ((R^T n) . d), and
-    u = axis_u . (c + s R d - origin).
+    u = axis_u . (c + s R d - origin). A sphere |X - origin| = r needs ``norm2`` = |d|^2: the
+    nearer root of |d|^2 s^2 - 2 s (R^T rel) . d + |rel|^2 - r^2 = 0, rel = origin - c.
     """
     rel = prim.origin[None, :] - centre  # [T, 3]
-    den = dot(np.einsum("tij,i->tj", rotation, prim.normal).astype(dtype))
-    s = (rel @ prim.normal).astype(dtype)[:, None, None] / den
+    if prim.shape == "sphere":
+        half_b = dot(np.einsum("tij,ti->tj", rotation, rel).astype(dtype))  # (R^T rel) . d
+        c = ((rel * rel).sum(1) - prim.half_u ** 2).astype(dtype)[:, None, None]
+        disc = half_b * half_b - norm2 * c
+        s = (half_b - np.sqrt(np.maximum(disc, 0))) / norm2
+        hit_ok = (disc >= 0) & (c > 0)  # the camera is never inside a sphere
+    else:
+        den = dot(np.einsum("tij,i->tj", rotation, prim.normal).astype(dtype))
+        s = (rel @ prim.normal).astype(dtype)[:, None, None] / den
     u = s * dot(np.einsum("tij,i->tj", rotation, prim.axis_u).astype(dtype)) - (rel @ prim.axis_u).astype(dtype)[:, None, None]
     v = s * dot(np.einsum("tij,i->tj", rotation, prim.axis_v).astype(dtype)) - (rel @ prim.axis_v).astype(dtype)[:, None, None]
     ok = s > _NEAR_CLIP_M
-    if prim.shape == "rect":
+    if prim.shape == "sphere":
+        ok &= hit_ok
+    elif prim.shape == "rect":
         ok &= (np.abs(u) <= prim.half_u) & (np.abs(v) <= prim.half_v)
     elif prim.shape == "disc":
         ok &= u * u + v * v <= prim.half_u * prim.half_u
@@ -460,9 +483,11 @@ def cast(scene: Scene, cam: StereoCamera, rotation: np.ndarray, centre: np.ndarr
     def dot(vc: np.ndarray) -> np.ndarray:
         return vc[:, 0, None, None] * dx + vc[:, 1, None, None] * dy + vc[:, 2, None, None]
 
+    norm2 = dx * dx + dy * dy + 1.0
+
     with np.errstate(divide="ignore", invalid="ignore"):
         for k, prim in enumerate(scene.primitives):
-            s, u, v, ok = _intersect(prim, rotation, centre, dot, np.float64)
+            s, u, v, ok = _intersect(prim, rotation, centre, dot, np.float64, norm2)
             s, u, v, ok = s[:, 0], u[:, 0], v[:, 0], ok[:, 0] & (s[:, 0] < best_z)
             best_z = np.where(ok, s, best_z)
             best_k = np.where(ok, k, best_k)
@@ -506,7 +531,8 @@ def render_log_intensity(scene: Scene, cam: StereoCamera, rotation: np.ndarray, 
                     def dot(vc, cx_=cx_, ry_=ry_):
                         return vc[:, 0, None, None] * cx_ + (vc[:, 1, None, None] * ry_ + vc[:, 2, None, None])
 
-                    s, u, v, ok = _intersect(prim, rotation, centre, dot, f32)
+                    norm2 = cx_ * cx_ + (ry_ * ry_ + f32(1.0))
+                    s, u, v, ok = _intersect(prim, rotation, centre, dot, f32, norm2)
                     bz = best_z[:, rs, cs]
                     ok &= s < bz
                     np.copyto(bz, s, where=ok)
@@ -685,6 +711,14 @@ def simulate_events(scene: Scene, cam: StereoCamera, traj: Trajectory, cfg: Synt
         pix = np.concatenate([pix, rng.integers(0, npix, n_noise)])
         t = np.concatenate([t, rng.uniform(0, cfg.duration_us, n_noise)])
         on = np.concatenate([on, rng.random(n_noise) < 0.5])
+        if cfg.hot_pixel_fraction > 0:
+            # Hot pixels: a fixed set firing at their own Poisson rate, each with one polarity.
+            hot = rng.choice(npix, int(round(cfg.hot_pixel_fraction * npix)), replace=False)
+            counts = rng.poisson(cfg.hot_pixel_rate_hz * cfg.duration_s, hot.size)
+            polarity = rng.random(hot.size) < 0.5
+            pix = np.concatenate([pix, np.repeat(hot, counts)])
+            t = np.concatenate([t, rng.uniform(0, cfg.duration_us, int(counts.sum()))])
+            on = np.concatenate([on, np.repeat(polarity, counts)])
         t_us = np.minimum(np.floor(t).astype(np.int64), cfg.duration_us - 1)
         order = np.argsort(t_us, kind="stable")
         pix, t_us, on = pix[order], t_us[order], on[order]
@@ -787,6 +821,7 @@ class SynthSequence:
     left: Events
     right: Events
     gt: GroundTruth
+    family: str = "classic"
 
 
 def make_camera(cfg: SynthConfig) -> StereoCamera:
@@ -900,7 +935,7 @@ def write_sequence(seq: SynthSequence, path: Path) -> None:
             "focal_px": cam.focal, "cx": cam.cx, "cy": cam.cy, "baseline_m": cam.baseline,
             "height": cam.height, "width": cam.width, "window_us": cfg.window_us,
             "t_offset_us": cfg.t_offset_us, "seed": seq.seed, "index": seq.index,
-            "stereo_flow_pooling": "avg4_div4",
+            "stereo_flow_pooling": "avg4_div4", "family": seq.family,
             "config": json.dumps(dataclasses.asdict(cfg)),
         }
         for k, v in attrs.items():
@@ -925,10 +960,14 @@ def sequence_name(index: int) -> str:
     return f"seq_{index:03d}"
 
 
-def _generate_one(out: Path, cfg: SynthConfig, seed: int, index: int, overwrite: bool) -> str:
-    """Simulate and publish sequence ``index``; returns its summary line."""
+def _generate_one(out: Path, cfg: SynthConfig, seed: int, index: int, overwrite: bool,
+                  family: str = "classic") -> str:
+    """Simulate and publish sequence ``index`` of ``family``; returns its summary line."""
+    from . import families
+
     final = out / sequence_name(index)
-    seq = simulate(cfg, seed, index)
+    seq = families.simulate(family, cfg, seed, index)
+    seq.family = family
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=out))
         try:
@@ -944,12 +983,18 @@ def _generate_one(out: Path, cfg: SynthConfig, seed: int, index: int, overwrite:
 
 
 def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: bool = False,
-             log=None, jobs: int = 1) -> list[Path]:
+             log=None, jobs: int = 1, family: str = "classic") -> list[Path]:
     """Generate ``sequences`` folders ``out/seq_000 ...`` (``jobs`` processes); returns their paths.
 
-    Every sequence depends only on (seed, index), so the output is the same for any ``jobs``.
+    Every sequence depends only on (family, seed, index), so the output is the same for any ``jobs``.
+    ``cfg`` is used as is by ``classic``; other families draw their own settings around it
+    (docs/synthetic.md, "Families").
     """
+    from . import families
+
     cfg.validate()
+    if family not in families.FAMILIES:
+        raise SynthConfigError(f"unknown family {family!r}: expected one of {list(families.FAMILIES)}")
     if sequences < 1:
         raise SynthConfigError(f"--sequences {sequences}: need at least 1")
     if jobs < 1:
@@ -964,7 +1009,7 @@ def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: 
             if final.exists():
                 raise SynthOutputError(f"{final} exists (pass --overwrite to replace it)")
     if jobs == 1 or sequences == 1:
-        lines = (_generate_one(out, cfg, seed, i, overwrite) for i in range(sequences))
+        lines = (_generate_one(out, cfg, seed, i, overwrite, family) for i in range(sequences))
         for line in lines:
             if log is not None:
                 log(line)
@@ -972,7 +1017,7 @@ def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: 
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=min(jobs, sequences)) as pool:
-            futures = [pool.submit(_generate_one, out, cfg, seed, i, overwrite) for i in range(sequences)]
+            futures = [pool.submit(_generate_one, out, cfg, seed, i, overwrite, family) for i in range(sequences)]
             for fut in futures:
                 line = fut.result()  # re-raises a worker's SynthError here
                 if log is not None:
@@ -1013,6 +1058,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--t-offset-us", type=int, default=d.t_offset_us, help="DSEC t_offset (1000000)")
     p.add_argument("--overwrite", action="store_true", help="replace existing sequence folders")
     p.add_argument("--jobs", type=int, default=1, help="sequences generated in parallel (default 1)")
+    p.add_argument("--family", default="classic",
+                   help="scene family: classic (default; the flags above as given), randomized (training: "
+                        "draws sensor, layout, textures and motion per sequence) or a held-out family "
+                        "(heldout-*, for `evaluate` only)")
+    p.add_argument("--hot-pixels", type=float, default=d.hot_pixel_fraction,
+                   help="share of hot pixels (default 0)")
+    p.add_argument("--hot-pixel-hz", type=float, default=d.hot_pixel_rate_hz, help="hot pixel rate (20)")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -1030,13 +1082,14 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
                        baseline_m=args.baseline_m, max_disp=args.max_disp, contrast=args.contrast,
                        contrast_sigma=args.contrast_sigma, refractory_us=args.refractory_us,
                        noise_rate_hz=args.noise_hz, supersample=args.supersample,
+                       hot_pixel_fraction=args.hot_pixels, hot_pixel_rate_hz=args.hot_pixel_hz,
                        t_offset_us=args.t_offset_us)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         generate(args.out, config_from_args(args), args.sequences, args.seed, args.overwrite,
-                 log=lambda m: print(m, file=sys.stderr), jobs=args.jobs)
+                 log=lambda m: print(m, file=sys.stderr), jobs=args.jobs, family=args.family)
     except SynthError as e:
         print(f"tes_export synth: error: {e}", file=sys.stderr)
         return 2

@@ -74,6 +74,11 @@ class TrainSettings:
     num_workers: int = 0
     progress: bool = True
     rank_weights: Path | None = None  # every rank writes its final weights here (DDP checks)
+    lr_schedule: str = "constant"  # or "cosine": warmup, then cosine decay to lr_floor * lr
+    warmup_steps: int = 0
+    lr_floor: float = 0.02
+    time_budget_s: float | None = None  # stop after this much training time; the schedule follows it
+    init_weights: Path | None = None  # start from these weights (fine-tuning), not from the seed's init
 
     def total_steps(self, batches_per_epoch: int) -> int:
         if self.steps is not None:
@@ -149,7 +154,7 @@ def save_weights_atomic(net: TESNet, path: Path) -> None:
 
 
 def save_checkpoint(path: Path, net: TESNet, opt: torch.optim.Optimizer, epoch: int, step: int,
-                    batch_in_epoch: int, settings: TrainSettings) -> None:
+                    batch_in_epoch: int, settings: TrainSettings, elapsed_s: float = 0.0) -> None:
     tensors = {f"model.{k}": v for k, v in net.state_dict().items()}
     sd = opt.state_dict()
     for pid, st in sd["state"].items():
@@ -164,6 +169,7 @@ def save_checkpoint(path: Path, net: TESNet, opt: torch.optim.Optimizer, epoch: 
         "size": json.dumps(list(settings.size)),
         "param_groups": json.dumps(sd["param_groups"]),
         "seed": str(settings.seed),
+        "elapsed_s": str(round(elapsed_s, 3)),
     }
     _atomic_save(tensors, path, meta)
 
@@ -198,7 +204,8 @@ def load_checkpoint(path: Path, net: TESNet, opt: torch.optim.Optimizer | None) 
                 _, pid, name = k.split(".", 2)
                 state.setdefault(int(pid), {})[name] = v
         opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return {"epoch": int(meta["epoch"]), "step": int(meta["step"]), "batch_in_epoch": int(meta["batch_in_epoch"])}
+    return {"epoch": int(meta["epoch"]), "step": int(meta["step"]), "batch_in_epoch": int(meta["batch_in_epoch"]),
+            "elapsed_s": float(meta.get("elapsed_s", 0.0))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -253,6 +260,29 @@ def clip_losses(model, net: TESNet, batch: dict, settings: TrainSettings, teache
 # --------------------------------------------------------------------------------------------
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(settings: TrainSettings, step: int, total: int, elapsed_s: float = 0.0) -> float:
+    """Learning rate of optimizer step ``step`` (0-based) of ``total``: constant, or a linear
+    warmup over ``warmup_steps`` followed by a cosine decay from ``lr`` to ``lr_floor * lr``.
+
+    With a time budget the decay's progress is the larger of the step and the time fractions, so
+    a run on a busy machine still ends at the low learning rate when its time is up."""
+    if settings.lr_schedule == "constant":
+        return settings.lr
+    if settings.lr_schedule != "cosine":
+        raise TrainError(f"unknown lr schedule {settings.lr_schedule!r}: expected one of {list(LR_SCHEDULES)}")
+    if step < settings.warmup_steps:
+        return settings.lr * (step + 1) / settings.warmup_steps
+    span = max(1, total - settings.warmup_steps)
+    progress = min(1.0, (step - settings.warmup_steps) / span)
+    if settings.time_budget_s:
+        progress = max(progress, min(1.0, elapsed_s / settings.time_budget_s))
+    floor = settings.lr_floor * settings.lr
+    return floor + (settings.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, rank: int, world: int) -> list[list[int]]:
     """This rank's batches of one epoch: DistributedSampler's shuffled order (drop_last, so every
     rank makes the same number of steps), cut into batches."""
@@ -293,7 +323,13 @@ def run_training(settings: TrainSettings, dataset: ClipDataset, log=print) -> TE
     teacher = load_teacher(settings.teacher, cfg) if settings.teacher else None
     out = Path(settings.out)
     ckpt_path = out / "checkpoint.safetensors"
-    start = {"epoch": 0, "step": 0, "batch_in_epoch": 0}
+    start = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "elapsed_s": 0.0}
+    if settings.init_weights is not None and settings.resume is None:
+        try:
+            load_weights(net, settings.init_weights)
+        except (ValueError, OSError) as e:
+            raise TrainError(f"initial weights {settings.init_weights}: {e}") from e
+        log(f"initialised from {settings.init_weights}")
     if settings.resume is not None:
         start = load_checkpoint(settings.resume, net, opt)
         log(f"resumed {settings.resume} at epoch {start['epoch']}, step {start['step']}")
@@ -321,18 +357,25 @@ def run_training(settings: TrainSettings, dataset: ClipDataset, log=print) -> TE
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=step, desc=f"train {config_ablation(cfg)}", unit="step", file=sys.stderr)
-    t_start = time.time()
+    t_start = time.time() - start.get("elapsed_s", 0.0)  # a resumed run keeps its time budget
+
+    def out_of_time() -> bool:
+        return settings.time_budget_s is not None and time.time() - t_start >= settings.time_budget_s
+
     try:
-        while step < total:
+        while step < total and not out_of_time():
             dataset.set_epoch(epoch)
             batches = epoch_batches(len(dataset), settings.batch_size, settings.seed, epoch, rank, world)
             for b, indices in enumerate(batches):
                 if b < skip:
                     continue
-                if step >= total:
+                if step >= total or out_of_time():
                     break
                 batch = collate([dataset[i] for i in indices])
                 parts = clip_losses(model, net, batch, settings, teacher)
+                lr = learning_rate(settings, step, total, time.time() - t_start)
+                for group in opt.param_groups:
+                    group["lr"] = lr
                 opt.zero_grad(set_to_none=True)
                 parts["loss"].backward()
                 opt.step()
@@ -345,7 +388,7 @@ def run_training(settings: TrainSettings, dataset: ClipDataset, log=print) -> TE
                     raise TrainError(f"step {step}: loss is not finite ({values.tolist()})")
                 if rank == 0:
                     row = dict(zip(("loss", "stereo", "tdc", "contrast", "flow"), values.tolist()))
-                    row.update(step=step, epoch=epoch, lr=settings.lr, seconds=round(time.time() - t_start, 3))
+                    row.update(step=step, epoch=epoch, lr=lr, seconds=round(time.time() - t_start, 3))
                     writer.writerow(row)
                     csv_file.flush()
                     if bar is not None:
@@ -353,8 +396,9 @@ def run_training(settings: TrainSettings, dataset: ClipDataset, log=print) -> TE
                         bar.set_postfix(loss=f"{row['loss']:.3f}", stereo=f"{row['stereo']:.3f}")
                 next_b = b + 1
                 done_epoch = next_b >= len(batches)
-                if rank == 0 and (step % settings.checkpoint_every == 0 or step >= total):
-                    save_checkpoint(ckpt_path, net, opt, epoch + done_epoch, step, 0 if done_epoch else next_b, settings)
+                if rank == 0 and (step % settings.checkpoint_every == 0 or step >= total or out_of_time()):
+                    save_checkpoint(ckpt_path, net, opt, epoch + done_epoch, step, 0 if done_epoch else next_b, settings,
+                                    time.time() - t_start)
             else:
                 skip = 0
                 epoch += 1
@@ -380,6 +424,12 @@ def run_training(settings: TrainSettings, dataset: ClipDataset, log=print) -> TE
             "batch_size": settings.batch_size,
             "world_size": world,
             "lr": settings.lr,
+            "lr_schedule": settings.lr_schedule,
+            "warmup_steps": settings.warmup_steps,
+            "lr_floor": settings.lr_floor,
+            "polarity_flip": getattr(dataset, "polarity_flip", False),
+            "time_budget_s": settings.time_budget_s,
+            "init_weights": str(settings.init_weights) if settings.init_weights else None,
             "lambda_t": settings.lambda_t,
             "lambda_c": settings.lambda_c,
             "clip_len": settings.clip_len,
@@ -415,6 +465,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--epochs", type=int, help="epochs (default 1 when --steps is not given)")
     p.add_argument("--batch-size", type=int, default=2, help="clips per step per process (default 2)")
     p.add_argument("--lr", type=float, default=8e-4, help="Adam learning rate (default 8e-4)")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
+                   help="constant (default) or cosine (warmup, then decay to --lr-floor x lr at the last step)")
+    p.add_argument("--warmup-steps", type=int, default=0, help="linear warmup steps of the cosine schedule")
+    p.add_argument("--lr-floor", type=float, default=0.02, help="last lr of the cosine schedule, times --lr")
+    p.add_argument("--time-budget-s", type=float, default=None,
+                   help="stop after this many seconds of training (the cosine schedule decays over it)")
+    p.add_argument("--init", type=Path, default=None, help="initial weights (safetensors) to fine-tune from")
+    p.add_argument("--polarity-flip", action="store_true",
+                   help="augmentation: negate a clip's polarities (voxels and events) with probability 1/2")
     p.add_argument("--lambda-t", type=float, default=None, help="TDC weight (default: config's, 0.1 MVSEC / 0.01 DSEC)")
     p.add_argument("--lambda-c", type=float, default=None, help="contrast weight (default 1e-5 MVSEC / 1e-8 DSEC)")
     p.add_argument("--ablation", choices=sorted(ABLATIONS), default="full", help="Table 3 variant (default full)")
@@ -446,7 +505,8 @@ def settings_from_args(args) -> tuple[TrainSettings, ClipDataset]:
         raise TrainError("--steps must be at least 1")
     if args.batch_size < 1:
         raise TrainError("--batch-size must be at least 1")
-    dataset = ClipDataset(sources, size, CLIP_LEN, stride=1, train=True, seed=args.seed, max_events=args.max_events)
+    dataset = ClipDataset(sources, size, CLIP_LEN, stride=1, train=True, seed=args.seed, max_events=args.max_events,
+                          polarity_flip=args.polarity_flip)
     resume = args.resume
     if resume is not None and str(resume) == "__out__":
         resume = args.out / "checkpoint.safetensors"
@@ -454,7 +514,9 @@ def settings_from_args(args) -> tuple[TrainSettings, ClipDataset]:
                              batch_size=args.batch_size, lr=args.lr, lambda_t=lam_t, lambda_c=lam_c,
                              seed=args.seed, checkpoint_every=max(1, args.checkpoint_every),
                              teacher=args.teacher, resume=resume, progress=not args.no_progress,
-                             rank_weights=args.rank_weights)
+                             rank_weights=args.rank_weights, lr_schedule=args.lr_schedule,
+                             warmup_steps=max(0, args.warmup_steps), lr_floor=args.lr_floor,
+                             time_budget_s=args.time_budget_s, init_weights=args.init)
     return settings, dataset
 
 

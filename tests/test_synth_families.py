@@ -1,0 +1,169 @@
+"""Scene families: the training family's draws follow their documented distributions, spheres and
+hot pixels are simulated correctly, and the held-out families share no layout, motion or texture
+code with the training data (checked by tracing every Python function call)."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from tes_export import families, synth
+from tes_export.families import heldout, randomized
+
+SMALL = synth.SynthConfig(height=36, width=48, duration_s=0.5)
+
+
+def test_training_config_draws_stay_in_their_ranges():
+    base = synth.SynthConfig()
+    draws = [randomized.draw_config(base, np.random.default_rng(i)) for i in range(300)]
+    c = np.array([d.contrast for d in draws])
+    assert c.min() >= 0.12 and c.max() <= 0.6
+    # Log-uniform: about half below the geometric mean of the range.
+    assert 0.4 < np.mean(c < np.sqrt(0.12 * 0.6)) < 0.6
+    assert all(0 <= d.contrast_sigma <= 0.3 * d.contrast + 1e-12 for d in draws)
+    r = np.array([d.refractory_us for d in draws])
+    assert r.min() >= 30 and r.max() <= 3000 and r.min() < 100 and r.max() > 1000
+    n = np.array([d.noise_rate_hz for d in draws])
+    assert n.min() >= 0.01 and n.max() <= 3.0
+    hot = np.array([d.hot_pixel_fraction for d in draws])
+    assert 0.4 < np.mean(hot == 0) < 0.6 and hot.max() <= 0.003
+    f = np.array([d.focal for d in draws]) / base.focal
+    assert f.min() >= 0.6 and f.max() <= 1.5
+    for d in draws:
+        d.validate()
+
+
+def test_training_layouts_cover_disparity_range_and_kinds():
+    """Every layout and primitive kind occurs; nearest disparities reach both small and large
+    values; the ground truth stays below max_disp (redrawn otherwise, as ``families.simulate``)."""
+    kinds, near = set(), []
+    steps = SMALL.window_us // SMALL.render_step_us
+    for i in range(16):
+        rng = families.family_rng("randomized", 0, i)
+        cfg, scene, traj = randomized.build(SMALL, rng)
+        kinds |= {p.shape for p in scene.primitives}
+        gt = synth.compute_ground_truth(scene, synth.make_camera(cfg), traj, steps, cfg.num_windows)
+        valid = gt.disparity[gt.disparity > 0]
+        near.append(valid.max())
+        assert valid.min() > 0
+    assert {"plane", "rect", "sphere"} <= kinds
+    near = np.array(near)
+    assert near.min() < 20 and near.max() > 24, near
+    assert (near < SMALL.max_disp).mean() > 0.8  # the rest are redrawn by families.simulate
+
+
+def test_sphere_depth_matches_closed_form():
+    """A sphere of radius r at depth Z straight ahead: the centre ray hits at Z - r, and every hit
+    lies on the sphere; the grid renderer agrees with the per-ray caster."""
+    cfg = synth.SynthConfig(height=32, width=40, duration_s=0.1)
+    cam = synth.make_camera(cfg)
+    z, r = 3.0, 1.0
+    back = synth.Primitive("plane", np.array([0, 0, 10.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 0, 0, 0.05)
+    ball = synth.Primitive("sphere", np.array([0, 0, z]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), r, r, 0.02)
+    tex = np.stack([randomized.random_texture(np.random.default_rng(k), 64) for k in range(2)])
+    scene = synth.Scene((back, ball), tex)
+    rot, centre = np.eye(3)[None], np.zeros((1, 3))
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    hit = synth.cast(scene, cam, rot, centre, xs.reshape(1, -1), ys.reshape(1, -1), shade=True)
+    on_ball = hit.primitive[0] == 1
+    assert 0.1 < on_ball.mean() < 0.9
+    dx = (xs.ravel() - cam.cx) / cam.focal
+    dy = (ys.ravel() - cam.cy) / cam.focal
+    p = np.stack([dx, dy, np.ones_like(dx)], 1) * hit.depth[0][:, None]
+    np.testing.assert_allclose(np.linalg.norm(p[on_ball] - [0, 0, z], axis=1), r, rtol=1e-9)
+    # Pixels just outside the silhouette: the ray misses (distance from the centre line > r).
+    ray_dist = np.linalg.norm(np.cross(np.stack([dx, dy, np.ones_like(dx)], 1), [0, 0, z]), axis=1) / np.sqrt(dx**2 + dy**2 + 1)
+    np.testing.assert_array_equal(on_ball, ray_dist <= r)
+    centre_px = np.argmin(dx**2 + dy**2)
+    assert abs(hit.depth[0][centre_px] - (z - r)) < 0.01
+    grid = synth.render_log_intensity(scene, cam, rot, centre)
+    np.testing.assert_allclose(grid[0], hit.log_intensity[0], atol=2e-4)
+
+
+def test_hot_pixels_fire_at_their_rate():
+    cfg = synth.SynthConfig(height=32, width=40, duration_s=1.0, hot_pixel_fraction=0.01, hot_pixel_rate_hz=200.0,
+                            noise_rate_hz=0.0, contrast=2.0, contrast_sigma=0.0)
+    plain = synth.SynthConfig(height=32, width=40, duration_s=1.0, noise_rate_hz=0.0, contrast=2.0, contrast_sigma=0.0)
+    hot = synth.simulate(cfg, seed=1)
+    ref = synth.simulate(plain, seed=1)
+    extra = len(hot.left) - len(ref.left)
+    n_hot = round(0.01 * 32 * 40)
+    assert abs(extra - n_hot * 200) < 5 * np.sqrt(n_hot * 200)
+    pix = hot.left.y.astype(int) * 40 + hot.left.x
+    counts = np.bincount(pix, minlength=32 * 40)
+    assert (counts > 100).sum() == n_hot
+    with pytest.raises(synth.SynthConfigError):
+        synth.SynthConfig(hot_pixel_fraction=0.5).validate()
+
+
+def _functions_called(fn, *args):
+    """Code objects of every Python function executed while running fn(*args)."""
+    seen = set()
+
+    def prof(frame, event, arg):
+        if event == "call":
+            seen.add(frame.f_code)
+
+    sys.setprofile(prof)
+    try:
+        fn(*args)
+    finally:
+        sys.setprofile(None)
+    return seen
+
+
+def _module_code(module):
+    out = set()
+    for obj in vars(module).values():
+        code = getattr(obj, "__code__", None)
+        if code is not None and getattr(obj, "__module__", None) == module.__name__:
+            out.add(code)
+    return out
+
+
+SCENE_CODE = {synth.random_scene.__code__, synth.random_trajectory.__code__, synth._random_texture.__code__}
+
+
+@pytest.mark.parametrize("family", families.HELDOUT)
+def test_heldout_families_share_no_scene_code_with_training(family):
+    base = synth.SynthConfig(height=36, width=48, duration_s=0.3)
+    called = _functions_called(heldout.FAMILIES[family], base, families.family_rng(family, 0, 0))
+    assert not called & _module_code(randomized)
+    assert not called & SCENE_CODE
+    assert called & _module_code(heldout)  # the trace works
+    # And the other way round: the training family never runs held-out code.
+    called_train = _functions_called(randomized.build, base, families.family_rng("randomized", 0, 0))
+    assert not called_train & _module_code(heldout)
+    assert called_train & _module_code(randomized)
+
+
+@pytest.mark.parametrize("family", families.HELDOUT)
+def test_heldout_families_have_valid_dense_ground_truth(family):
+    base = synth.SynthConfig(height=36, width=48, duration_s=0.3)
+    seq = families.simulate(family, base, seed=0, index=0)
+    d = seq.gt.disparity
+    assert (d > 0).mean() > 0.99 and d.max() < base.max_disp
+    assert d.max() - d[d > 0].min() > 3  # several depths, not one plane
+    assert len(seq.left) > 1000 and len(seq.right) > 1000
+    other = families.simulate(family, base, seed=0, index=1)
+    assert not np.array_equal(other.gt.disparity, d)
+
+
+def test_unknown_family_is_a_config_error():
+    with pytest.raises(synth.SynthConfigError):
+        families.simulate("nope", SMALL, 0, 0)
+
+
+def test_family_is_recorded_and_classic_is_unchanged(tmp_path):
+    import h5py
+
+    cfg = synth.SynthConfig(height=24, width=32, duration_s=0.2)
+    synth.generate(tmp_path / "c", cfg, 1, seed=2)
+    synth.generate(tmp_path / "r", cfg, 1, seed=2, family="randomized")
+    with h5py.File(tmp_path / "c" / "seq_000" / "synthetic" / "ground_truth.h5") as f:
+        assert f.attrs["family"] == "classic"
+        np.testing.assert_array_equal(f["disparity"][()], synth.simulate(cfg, 2, 0).gt.disparity)
+    with h5py.File(tmp_path / "r" / "seq_000" / "synthetic" / "ground_truth.h5") as f:
+        assert f.attrs["family"] == "randomized"
