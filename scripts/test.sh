@@ -1,12 +1,33 @@
 #!/usr/bin/env bash
 # Runs every test: Rust (cargo test) and Python (pytest: torch, onnxruntime, the Rust runtimes).
+# Every suite runs even when an earlier one fails; the summary names each failed suite and the
+# exit status is non-zero if any failed.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# The full setup: torch and the exporter are needed by the tests (the demo goes without).
+export TES_SETUP=full
 # shellcheck disable=SC1091
 . "$ROOT/scripts/setup.sh"
+set -euo pipefail
 cd "$ROOT"
-echo "== cargo test"
-cargo test --workspace --quiet
-cargo test --quiet --manifest-path custom-ops/pylib/Cargo.toml
-echo "== pytest"
-python -m pytest -q tests
+
+failed=()
+suite() {
+    local name="$1"
+    shift
+    echo "== $name"
+    if ! "$@"; then
+        failed+=("$name")
+    fi
+}
+# --no-fail-fast: every test binary runs, and cargo lists each one that failed.
+suite "cargo test (workspace)" cargo test --workspace --quiet --no-fail-fast
+suite "cargo test (custom-ops/pylib)" cargo test --quiet --no-fail-fast --manifest-path custom-ops/pylib/Cargo.toml
+suite "pytest" python -m pytest -q tests
+
+if [ ${#failed[@]} -gt 0 ]; then
+    echo "== FAILED: ${#failed[@]} suite(s):"
+    printf '   %s\n' "${failed[@]}"
+    exit 1
+fi
+echo "== all suites passed"

@@ -57,14 +57,12 @@ fn build_session(config: &OrtConfig, bytes: &[u8], label: &str) -> Result<Sessio
     // of a graph's intermediates stays reserved; tensors are then taken from and given back to
     // the shared arena as they live and die. Peak RSS of an MVSEC stream: 328 -> 192 MiB, same speed.
     let b = b.with_env_allocators().map_err(|e| ort_err(ctx())(e.into()))?;
-    let b = b.with_memory_pattern(false).map_err(|e| ort_err(ctx())(e.into()))?;
-    let mut b = if config.custom_ops {
-        let domain = tes_ops_ort::operator_domain().map_err(ort_err(ctx()))?;
-        b.with_operators(domain).map_err(|e| ort_err(ctx())(e.into()))?
+    let mut b = b.with_memory_pattern(false).map_err(|e| ort_err(ctx())(e.into()))?;
+    if config.custom_ops {
+        tes_ops_ort::commit_with_operators(b, |b| b.commit_from_memory(bytes)).map_err(ort_err(ctx()))
     } else {
-        b
-    };
-    b.commit_from_memory(bytes).map_err(ort_err(ctx()))
+        b.commit_from_memory(bytes).map_err(ort_err(ctx()))
+    }
 }
 
 impl OrtGraph {

@@ -166,16 +166,12 @@ fn main() {
                 .unwrap()
                 .commit_from_file(graphs.join(format!("{config}_{op}_standard.onnx")))
                 .unwrap();
-            let mut tes = Session::builder(&env)
-                .unwrap()
-                .with_intra_threads(threads)
-                .map_err(ort::Error::<()>::from)
-                .unwrap()
-                .with_operators(tes_ops_ort::operator_domain().unwrap())
-                .map_err(ort::Error::<()>::from)
-                .unwrap()
-                .commit_from_file(graphs.join(format!("{config}_{op}_tes.onnx")))
-                .unwrap();
+            let tes_builder =
+                Session::builder(&env).unwrap().with_intra_threads(threads).map_err(ort::Error::<()>::from).unwrap();
+            let mut tes = tes_ops_ort::commit_with_operators(tes_builder, |b| {
+                b.commit_from_file(graphs.join(format!("{config}_{op}_tes.onnx")))
+            })
+            .unwrap();
             let names: Vec<String> = standard.inputs().iter().map(|i| i.name().to_string()).collect();
             let warp = op.ends_with("warp");
             for flow in [Flow::Smooth, Flow::Random] {

@@ -36,12 +36,9 @@ fn run(dir: &std::path::Path) -> Result<(golden_clip::Golden, BTreeMap<String, f
     });
     let env = ort::init_from(&lib).map_err(|e| format!("{}: {e}", lib.display()))?.build().map_err(|e| e.to_string())?;
     let e = |e: ort::Error| e.to_string();
-    let mut session = Session::builder(&env)
-        .map_err(e)?
-        .with_operators(tes_ops_ort::operator_domain().map_err(e)?)
-        .map_err(|x| x.to_string())?
-        .commit_from_file(dir.join("model.onnx"))
-        .map_err(e)?;
+    let builder = Session::builder(&env).map_err(e)?;
+    let mut session =
+        tes_ops_ort::commit_with_operators(builder, |b| b.commit_from_file(dir.join("model.onnx"))).map_err(e)?;
     let golden = golden_clip::Golden::load(&dir.join("golden.safetensors"))?;
     let input_names: Vec<String> = session.inputs().iter().map(|i| i.name().to_string()).collect();
     let output_names: Vec<String> = session.outputs().iter().map(|o| o.name().to_string()).collect();

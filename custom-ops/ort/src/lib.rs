@@ -3,12 +3,13 @@
 //! ```no_run
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let env = ort::init_from("libonnxruntime.so.1.31.1")?.build()?;
-//! let session = ort::session::Session::builder(&env)?
-//!     .with_operators(tes_ops_ort::operator_domain()?)
-//!     .map_err(ort::Error::<()>::from)?
-//!     .commit_from_file("model.onnx")?;
+//! let builder = ort::session::Session::builder(&env)?;
+//! let session = tes_ops_ort::commit_with_operators(builder, |b| b.commit_from_file("model.onnx"))?;
 //! # Ok(()) }
 //! ```
+//!
+//! Sessions with the operators are made through [`commit_with_operators`] only: ONNX Runtime's
+//! first registration of a custom domain in a process is not thread-safe (see there).
 //!
 //! Each operator declares float32 inputs and outputs, so ONNX Runtime rejects a graph feeding
 //! another type when the session is created. Shapes are checked twice: by shape inference (when
@@ -17,11 +18,14 @@
 //! Kernels write straight into the output tensor ONNX Runtime allocates.
 
 use std::ops::RangeInclusive;
+use std::sync::Mutex;
 
 use ort::operator::{
     BoxedKernel, ComputeContext, KernelContext, Operator, OperatorDomain, OperatorInput, OperatorOutput,
     ShapeInferenceContext,
 };
+use ort::session::Session;
+use ort::session::builder::SessionBuilder;
 use ort::value::{Shape, SymbolicDimensions, TensorElementType, ValueRef, ValueType};
 use tes_kernels::{KernelError, shapes};
 
@@ -32,11 +36,45 @@ pub const DOMAIN: &str = "tes";
 pub const DOMAIN_VERSION: RangeInclusive<u32> = 1..=u32::MAX;
 
 /// The `tes` operator domain with `SpatialWarp`, `CostVolumeWarp`, `Entropy` and
-/// `EntropyFusion`, for [`ort::session::builder::SessionBuilder::with_operators`].
+/// `EntropyFusion`.
+///
+/// Crate-private: a session gets it through [`commit_with_operators`], which guards ONNX
+/// Runtime's registration race; the Python-onnxruntime library (`custom-ops/pylib`, which
+/// compiles this file as a module) hands it to Python's session options.
+pub(crate) fn operator_domain() -> ort::Result<OperatorDomain> {
+    OperatorDomain::new(DOMAIN)?.add(SpatialWarp)?.add(CostVolumeWarp)?.add(Entropy)?.add(EntropyFusion)
+}
+
+/// Set once a session with the `tes` domain has been created in this process; its mutex
+/// serialises session creation until then.
+#[allow(dead_code, reason = "custom-ops/pylib compiles this file but Python creates its sessions")]
+static DOMAIN_REGISTERED: Mutex<bool> = Mutex::new(false);
+
+/// Adds the `tes` operators to `builder` and creates the session with `commit` (e.g.
+/// `|b| b.commit_from_file(path)` or `|b| b.commit_from_memory(bytes)`).
+///
+/// Why the lock: creating a session with a custom domain makes ONNX Runtime (`CreateCustomRegistry`)
+/// look the domain up in ONNX's process-wide `DomainToVersionRange` map and add it when missing,
+/// with no lock. Two sessions created at once in a fresh process can both miss it; the second
+/// add then throws "Trying to add a domain to DomainToVersion map, but the domain is already
+/// exist" and that session fails. So creations are serialised until one has succeeded (the
+/// domain is then in the map for good and later creations only read it, in parallel).
 ///
 /// The ONNX Runtime library must be initialised (e.g. `ort::init_from(path)`) first.
-pub fn operator_domain() -> ort::Result<OperatorDomain> {
-    OperatorDomain::new(DOMAIN)?.add(SpatialWarp)?.add(CostVolumeWarp)?.add(Entropy)?.add(EntropyFusion)
+#[allow(dead_code, reason = "custom-ops/pylib compiles this file but Python creates its sessions")]
+pub fn commit_with_operators(
+    builder: SessionBuilder,
+    commit: impl FnOnce(&mut SessionBuilder) -> ort::Result<Session>,
+) -> ort::Result<Session> {
+    let mut builder = builder.with_operators(operator_domain()?).map_err(ort::Error::<()>::from)?;
+    let mut registered = DOMAIN_REGISTERED.lock().unwrap_or_else(|p| p.into_inner());
+    if *registered {
+        drop(registered);
+        return commit(&mut builder);
+    }
+    let session = commit(&mut builder)?;
+    *registered = true;
+    Ok(session)
 }
 
 fn kernel_error(e: KernelError) -> ort::Error {

@@ -1,48 +1,16 @@
 //! The tes operators through ONNX Runtime (`ort`): the torch vectors, the ONNX GridSample cases,
 //! the four-op graph, and bad input (errors, or the documented output, never a crash).
-//!
-//! The ONNX Runtime library is `$ORT_DYLIB_PATH`, else the Python wheel's copy in the
-//! workspace's `.venv` (what `scripts/setup.sh` exports); the tests fail if neither exists.
 
 #[path = "../../testdata.rs"]
 mod testdata;
+mod common;
 
-use std::path::PathBuf;
-use std::sync::OnceLock;
-
-use ort::environment::Environment;
 use ort::session::Session;
 use ort::value::Tensor;
 use testdata::{Array, OPS, arr, assert_close, cases, crop, load};
 
-fn ort_library() -> PathBuf {
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
-        return p.into();
-    }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1")
-}
-
-fn env() -> &'static Environment {
-    static ENV: OnceLock<Environment> = OnceLock::new();
-    ENV.get_or_init(|| {
-        let lib = ort_library();
-        assert!(lib.exists(), "ONNX Runtime library {} not found: set ORT_DYLIB_PATH", lib.display());
-        ort::init_from(&lib)
-            .unwrap_or_else(|e| panic!("loading {}: {e}", lib.display()))
-            .build()
-            .expect("ONNX Runtime environment")
-    })
-}
-
 fn session(name: &str) -> ort::Result<Session> {
-    let path = testdata::dir().join(name);
-    Session::builder(env())?
-        .with_operators(tes_ops_ort::operator_domain()?)
-        .map_err(ort::Error::<()>::from)?
-        .with_intra_threads(1)
-        .map_err(ort::Error::<()>::from)?
-        .commit_from_file(path)
+    common::session(&testdata::dir(), name)
 }
 
 /// Runs `session` on named inputs; returns output `out_name`.
