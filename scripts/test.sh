@@ -4,8 +4,6 @@
 # exit status is non-zero if any failed.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-# The full setup: torch and the exporter are needed by the tests (the demo goes without).
-export TES_SETUP=full
 # shellcheck disable=SC1091
 . "$ROOT/scripts/setup.sh"
 set -euo pipefail
