@@ -227,6 +227,13 @@ def _strip_module_prefix(model: onnx.ModelProto) -> None:
                 node.input[i] = rename[n]
 
 
+def strip_initializers(model: onnx.ModelProto) -> None:
+    """Drop the values of every initializer, keeping names, types and dims."""
+    for t in model.graph.initializer:
+        for field in ("raw_data", "float_data", "double_data", "int32_data", "int64_data", "uint64_data"):
+            t.ClearField(field)
+
+
 def export_package_dir(
     config: str,
     out: Path,
@@ -236,7 +243,12 @@ def export_package_dir(
     frames: int = 8,
     seed: int = 0,
     golden: str = "full",
+    graph_only: bool = False,
 ) -> None:
+    """Write OUT/model.onnx, weights.safetensors and golden.safetensors (``golden`` "none": no
+    golden clip). ``graph_only``: model.onnx keeps every initializer's name, type and shape but
+    no values; ``tes convert model.onnx --weights weights.safetensors`` fills them (a second
+    sensor size of a shipped model costs a graph, not another copy of the weights)."""
     cfg = load_config(config)
     torch.manual_seed(seed)
     net = TESNet(cfg).eval()
@@ -263,19 +275,23 @@ def export_package_dir(
     try:
         model = export_onnx(net, tmp / "model.onnx", h, w, mode, input_size)
         save_graph_weights(model, tmp / "weights.safetensors")
+        if graph_only:
+            strip_initializers(model)
+            onnx.save(model, str(tmp / "model.onnx"))
         from safetensors.torch import save_file
 
-        tensors = run_golden(net, golden_inputs(cfg, h, w, frames, seed), light=golden == "light")
-        meta = {
-            "golden": golden,
-            "config": cfg.name,
-            "frames": str(frames),
-            "height": str(h),
-            "width": str(w),
-            "bins": str(cfg.bins),
-            "max_disp": str(cfg.max_disp),
-        }
-        save_file(tensors, str(tmp / "golden.safetensors"), metadata=meta)
+        if golden != "none":
+            tensors = run_golden(net, golden_inputs(cfg, h, w, frames, seed), light=golden == "light")
+            meta = {
+                "golden": golden,
+                "config": cfg.name,
+                "frames": str(frames),
+                "height": str(h),
+                "width": str(w),
+                "bins": str(cfg.bins),
+                "max_disp": str(cfg.max_disp),
+            }
+            save_file(tensors, str(tmp / "golden.safetensors"), metadata=meta)
         for f in tmp.iterdir():
             f.chmod(0o644)  # safetensors writes 0600
         if out.exists():
@@ -298,13 +314,16 @@ def main(argv=None) -> int:
     ap.add_argument("--size", help="padded HxW, multiples of 12 (default: the config's padded size)")
     ap.add_argument("--frames", type=int, default=8, help="golden clip length (default 8)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--golden", choices=("full", "light"), default="full",
-                    help="light: leave the cost volumes out of the golden clip (for shipped models)")
+    ap.add_argument("--golden", choices=("full", "light", "none"), default="full",
+                    help="light: leave the cost volumes out of the golden clip (for shipped models); none: no clip")
+    ap.add_argument("--graph-only", action="store_true",
+                    help="model.onnx without initializer values (filled by `tes convert --weights weights.safetensors`)")
     ap.add_argument("--out", type=Path, required=True, help="output directory (replaced atomically)")
     args = ap.parse_args(argv)
     try:
         size = parse_size(args.size) if args.size else None
-        export_package_dir(args.config, args.out, args.weights, args.ops, size, args.frames, args.seed, args.golden)
+        export_package_dir(args.config, args.out, args.weights, args.ops, size, args.frames, args.seed, args.golden,
+                           args.graph_only)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

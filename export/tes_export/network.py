@@ -394,13 +394,44 @@ def build_network(cfg: TESConfig) -> TESNet:
     return TESNet(cfg)
 
 
+def graph_weights(path) -> dict[str, torch.Tensor]:
+    """The weights inside an exported ``model.onnx``, by state-dict name.
+
+    Initializers are named by their state-dict keys; the exporter stores a tensor that equals
+    another once and names the copy through an ``Identity`` node (a residual block's two BatchNorm
+    biases get identical Adam updates and stay equal), so those aliases are read back too.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    try:
+        graph = onnx.load(str(path)).graph
+    except OSError:
+        raise
+    except Exception as e:  # protobuf's DecodeError: not an ONNX file
+        raise ValueError(f"{path}: not an ONNX model ({e})") from e
+    tensors = {}
+    for t in graph.initializer:
+        name = t.name[len("net."):] if t.name.startswith("net.") else t.name
+        tensors[name] = torch.from_numpy(numpy_helper.to_array(t).copy())
+    by_graph_name = {t.name: tensors[t.name[len("net."):] if t.name.startswith("net.") else t.name]
+                     for t in graph.initializer}
+    for n in graph.node:
+        if n.op_type == "Identity" and n.input[0] in by_graph_name and n.output[0].startswith("net."):
+            tensors.setdefault(n.output[0][len("net."):], by_graph_name[n.input[0]])
+    return tensors
+
+
 def load_weights(net: TESNet, path) -> None:
-    """Load a safetensors state dict; names what does not match the network."""
+    """Load a safetensors state dict, or the weights of an exported ``model.onnx`` (which has no
+    training-only head: ``head0`` keeps its initial values); names what does not match the network."""
     from safetensors.torch import load_file
 
-    tensors = load_file(str(path))
+    from_graph = str(path).endswith(".onnx")
+    tensors = graph_weights(path) if from_graph else load_file(str(path))
     own = net.state_dict()
-    missing = sorted(k for k in set(own) - set(tensors) if not k.endswith(_BN_COUNTER))
+    missing = sorted(k for k in set(own) - set(tensors)
+                     if not k.endswith(_BN_COUNTER) and not (from_graph and k.startswith(_TRAINING_ONLY)))
     unknown = sorted(set(tensors) - set(own))
     wrong = sorted(
         f"{k}: file {list(tensors[k].shape)} vs network {list(own[k].shape)}"
@@ -421,6 +452,8 @@ def load_weights(net: TESNet, path) -> None:
 
 # BatchNorm's step counter: a training statistic no graph uses, so weight files leave it out.
 _BN_COUNTER = "num_batches_tracked"
+# The auxiliary head of the first cost volume's disparity (loss on D^0), absent from exported graphs.
+_TRAINING_ONLY = ("head0.",)
 
 
 def save_weights(net: TESNet, path) -> None:
