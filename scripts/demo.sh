@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# The demo: builds everything (first run: a few minutes), then runs the shipped model on a built-in
-# synthetic stereo event sequence and writes colour disparity PNGs beside the ground truth.
+# The demo: installs what running a model needs (the onnxruntime wheel, no torch) and builds the
+# `tes` binary (a few minutes the first time, progress shown), then runs the shipped model on the
+# built-in synthetic stereo event sequence (models/demo-sequence) and writes colour disparity
+# PNGs beside the ground truth. Afterwards `target/debug/tes` runs on your own data (README).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export TES_SETUP=demo
 # shellcheck disable=SC1091
 . "$ROOT/scripts/setup.sh" >&2
 cd "$ROOT"
 # The default output is the demo's own scratch folder: a rerun replaces it.
 if [ -z "${1:-}" ]; then rm -rf out/demo; fi
+echo "== $(date +%H:%M:%S) tes demo" >&2
 exec "$TES_BIN" demo --out "${1:-out/demo}"

@@ -1,41 +1,72 @@
 #!/usr/bin/env bash
-# Installs everything TES needs on a fresh Debian machine (idempotent): apt packages, a Python
-# venv with the pinned export package, and the Rust builds. Source it to get the environment.
-set -euo pipefail
-ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-cd "$ROOT"
+# Installs what TES needs on a fresh Debian machine (idempotent): apt packages, a Python venv
+# (.venv) and the Rust builds. Run it, or source it (`. scripts/setup.sh`) to also get the
+# environment (venv, ORT_DYLIB_PATH, TES_ROOT, TES_BIN) in your shell; a sourcing shell keeps its
+# own options (the strict ones apply inside the install steps only).
+#
+# TES_SETUP=demo: only what running a model needs, the onnxruntime wheel (tens of MB; no torch)
+# and the `tes` binary. Default (full): the export package with torch and the test tools, and
+# every Rust target (what scripts/test.sh needs).
 
-need_apt=()
-for pkg in libhdf5-dev pkg-config; do
-    dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
-done
-if [ ${#need_apt[@]} -gt 0 ]; then
-    echo "== apt: ${need_apt[*]}"
-    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-    $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+_tes_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+_tes_mode="${TES_SETUP:-full}"
+
+if ! (
+    set -euo pipefail
+    cd "$_tes_root"
+    step() { echo "== $(date +%H:%M:%S) $*"; }
+
+    need_apt=()
+    for pkg in libhdf5-dev pkg-config; do
+        dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+    done
+    if [ ${#need_apt[@]} -gt 0 ]; then
+        step "apt: ${need_apt[*]}"
+        SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+        $SUDO apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+    fi
+
+    if [ ! -x .venv/bin/python ]; then
+        step "python venv (.venv)"
+        python3 -m venv .venv
+    fi
+    # shellcheck disable=SC1091
+    . .venv/bin/activate
+    if [ "$_tes_mode" = demo ]; then
+        if ! python -c "import onnxruntime" 2>/dev/null; then
+            step "pip install onnxruntime (the ONNX Runtime library tes loads; no torch)"
+            python -m pip install -q --disable-pip-version-check "onnxruntime==1.31.1" "numpy==2.4.6"
+        fi
+        step "cargo build -p tes-cli (the tes binary; the first build takes a few minutes)"
+        cargo build -p tes-cli
+    else
+        if ! python -c "import tes_export, torch, onnxruntime, h5py, hdf5plugin, pytest" 2>/dev/null \
+           || [ export/pyproject.toml -nt .venv/.tes-installed ]; then
+            step "pip install -e export[test] (torch is a large download the first time)"
+            python -m pip install -q --upgrade pip
+            python -m pip install -q -e "export[test]"
+            touch .venv/.tes-installed
+        fi
+        step "cargo build --workspace --all-targets"
+        cargo build --workspace --all-targets
+        step "cargo build custom-ops/pylib (the custom ops for Python onnxruntime)"
+        cargo build --manifest-path custom-ops/pylib/Cargo.toml
+    fi
+); then
+    echo "scripts/setup.sh failed" >&2
+    unset _tes_root _tes_mode
+    # `return` when sourced (the shell stays open), `exit` when run.
+    return 1 2>/dev/null || exit 1
 fi
 
-if [ ! -x .venv/bin/python ]; then
-    echo "== python venv"
-    python3 -m venv .venv
-fi
 # shellcheck disable=SC1091
-. .venv/bin/activate
-if ! python -c "import tes_export, torch, onnxruntime, h5py, hdf5plugin, pytest" 2>/dev/null \
-   || [ export/pyproject.toml -nt .venv/.tes-installed ]; then
-    echo "== pip install -e export[test] (torch is a large download the first time)"
-    python -m pip install -q --upgrade pip
-    python -m pip install -q -e "export[test]"
-    touch .venv/.tes-installed
+. "$_tes_root/.venv/bin/activate"
+ORT_DYLIB_PATH="$(python -c 'import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi"))')/libonnxruntime.so.1.31.1"
+export ORT_DYLIB_PATH
+export TES_ROOT="$_tes_root"
+export TES_BIN="$_tes_root/target/debug/tes"
+if [ "$_tes_mode" != demo ]; then
+    export TES_OPS_LIBRARY="$_tes_root/custom-ops/pylib/target/debug/libtes_ops_pylib.so"
 fi
-
-ORT_LIB="$(python -c 'import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi"))')/libonnxruntime.so.1.31.1"
-export ORT_DYLIB_PATH="$ORT_LIB"
-export TES_ROOT="$ROOT"
-
-echo "== cargo build"
-cargo build --workspace --all-targets --quiet
-cargo build --quiet --manifest-path custom-ops/pylib/Cargo.toml
-export TES_BIN="$ROOT/target/debug/tes"
-export TES_OPS_LIBRARY="$ROOT/custom-ops/pylib/target/debug/libtes_ops_pylib.so"
+unset _tes_root _tes_mode

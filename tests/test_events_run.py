@@ -111,21 +111,26 @@ def png_of(disp: np.ndarray) -> np.ndarray:
     return np.clip(v, 0, 65535).astype(np.uint16)
 
 
-def frame_ends(out: Path) -> list[int]:
+def frame_ends(out: Path, stems=None) -> list[int]:
+    """frames.txt: `index t_end_us [name]`, the name where it is not the %06d index."""
     lines = [s.split() for s in (out / "frames.txt").read_text().splitlines() if s]
-    assert [int(i) for i, _ in lines] == list(range(len(lines)))
-    return [int(t) for _, t in lines]
+    assert [int(f[0]) for f in lines] == list(range(len(lines)))
+    stems = stems or [f"{i:06d}" for i in range(len(lines))]
+    assert [f[2] if len(f) == 3 else f"{int(f[0]):06d}" for f in lines] == stems
+    return [int(f[1]) for f in lines]
 
 
-def check_outputs(out: Path, ends: list[int], size=(H, W), npy=True) -> np.ndarray | None:
-    """One PNG per window, 16-bit at the sensor size, = the .npy disparity * 256; the window ends
-    in frames.txt; nothing staged left beside `out`. Returns the .npy disparities."""
+def check_outputs(out: Path, ends: list[int], size=(H, W), npy=True, stems=None) -> np.ndarray | None:
+    """One PNG per window, 16-bit at the sensor size, = the .npy disparity * 256, named by
+    `stems` (default %06d by window; DSEC frames: the dataset's names); the window ends in
+    frames.txt; nothing staged left beside `out`. Returns the .npy disparities, in window order."""
+    stems = stems or [f"{i:06d}" for i in range(len(ends))]
     names = sorted(p.name for p in (out / "disparity").iterdir())
-    assert names == [f"{i:06d}.png" for i in range(len(ends))]
-    assert frame_ends(out) == ends
+    assert names == sorted(f"{s}.png" for s in stems)
+    assert frame_ends(out, stems) == ends
     disp = read_npy_frames(out) if npy else None
-    for i, name in enumerate(names):
-        png = read_png16(out / "disparity" / name, size)
+    for i, stem in enumerate(stems):
+        png = read_png16(out / "disparity" / f"{stem}.png", size)
         if disp is not None:
             assert disp[i].shape == tuple(size) and np.isfinite(disp[i]).all()
             np.testing.assert_array_equal(png, png_of(disp[i]))
@@ -197,7 +202,8 @@ def test_dsec_folder_one_png_per_ground_truth_time(pkg, net, tmp_path):
     out = tmp_path / "out"
     r = tes("run", pkg, "--events", seq, "--out", out, "--npy", check=True)
     ends = [T_OFFSET + t for t in gt_times]
-    got = check_outputs(out, ends)
+    # Named as DSEC names the ground truth (write_dsec_folder: 000000, 000002, ...).
+    got = check_outputs(out, ends, stems=[f"{2 * i:06d}" for i in range(len(gt_times))])
     windows, outside = [], 0
     for t1 in ends:
         ev, n_out = {}, 0
@@ -373,16 +379,18 @@ def test_dsec_submission_layout(dsec_pkg, tmp_path):
     r = tes("run", dsec_pkg, "--events", seq, "--test-csv", csv_dir, "--out", out, "--dsec-submission", sub,
             "--npy", check=True)
     assert f"DSEC submission {sub}: 1 sequence(s), 3 files, checker passed" in r.stderr
-    check_outputs(out, [t for t, _ in TEST_ROWS], size=(480, 640))
+    # Test rows name their frames by file_index, as the benchmark does.
+    stems = [f"{fi:06d}" for _, fi in TEST_ROWS]
+    check_outputs(out, [t for t, _ in TEST_ROWS], size=(480, 640), stems=stems)
     # tes's checker on the result
     c = tes("eval", "--check-submission", sub, "--test-csv", csv_dir)
     assert c.returncode == 0, c.stderr + c.stdout
     # and by hand: one folder per sequence, one %06d.png per csv row, 16-bit 480 x 640
     assert sorted(p.name for p in sub.iterdir()) == [SEQ]
     assert sorted(p.name for p in (sub / SEQ).iterdir()) == ["000004.png", "000006.png", "000010.png"]
-    for k, (_, fi) in enumerate(TEST_ROWS):
+    for _, fi in TEST_ROWS:
         png = read_png16(sub / SEQ / f"{fi:06d}.png", (480, 640))
-        np.testing.assert_array_equal(png, read_png16(out / "disparity" / f"{k:06d}.png", (480, 640)))
+        np.testing.assert_array_equal(png, read_png16(out / "disparity" / f"{fi:06d}.png", (480, 640)))
     assert staging_left(tmp_path) == []
 
     # The csv inside the sequence folder (test_timestamps.csv) gives the same submission.
@@ -395,7 +403,7 @@ def test_dsec_submission_layout(dsec_pkg, tmp_path):
     # --test-csv FILE without a submission: the windows end at its rows
     out3 = tmp_path / "out3"
     tes("run", dsec_pkg, "--events", seq, "--test-csv", csv_dir / f"{SEQ}.csv", "--out", out3, check=True)
-    check_outputs(out3, [t for t, _ in TEST_ROWS], size=(480, 640), npy=False)
+    check_outputs(out3, [t for t, _ in TEST_ROWS], size=(480, 640), npy=False, stems=stems)
 
 
 def test_dsec_submission_refusals_write_nothing(dsec_pkg, pkg, tmp_path):

@@ -32,7 +32,18 @@ enum Command {
     Demo(cmd::demo::DemoArgs),
 }
 
+/// A reader that closes the pipe early (`tes inspect --json PKG | head`) ends `tes` quietly, as
+/// it ends `cat`: Rust's runtime ignores SIGPIPE, so every later `println!` would panic on the
+/// EPIPE error instead.
+fn default_sigpipe() {
+    // SAFETY: restores the default disposition of one signal before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    default_sigpipe();
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {
         Command::Convert(a) => cmd::convert::run(a),

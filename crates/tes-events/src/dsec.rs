@@ -276,6 +276,27 @@ impl DsecCamera {
 }
 
 /// A DSEC sequence folder as a [`WindowSource`].
+/// A sequence's ground truth: `disparity/timestamps.txt` paired in order with the sorted PNGs
+/// of `disparity/event/` (DSEC numbers them by camera frame, `000000.png, 000002.png, ...`).
+pub fn ground_truth_frames(root: &Path) -> Result<Vec<(i64, PathBuf)>> {
+    let ts_path = root.join("disparity").join("timestamps.txt");
+    if !ts_path.is_file() {
+        return Err(EventsError::Missing { path: root.into(), what: "disparity/timestamps.txt".into() });
+    }
+    let ts = read_timestamps(&ts_path)?;
+    let png_dir = root.join("disparity").join("event");
+    let mut pngs: Vec<PathBuf> = std::fs::read_dir(&png_dir)
+        .map_err(io_err(&png_dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "png"))
+        .collect();
+    pngs.sort();
+    if pngs.len() != ts.len() {
+        return Err(format_err(&ts_path, format!("{} timestamps but {} PNGs in {}", ts.len(), pngs.len(), png_dir.display())));
+    }
+    Ok(ts.into_iter().zip(pngs).collect())
+}
+
 pub struct DsecSequence {
     root: PathBuf,
     left: DsecCamera,
@@ -317,22 +338,10 @@ impl DsecSequence {
         let targets: Vec<(i64, Option<usize>, Option<u32>)> = if let Some(csv) = &test_csv {
             read_test_csv(csv)?.iter().map(|r| (r.timestamp_us, None, Some(r.file_index))).collect()
         } else if ts_path.is_file() {
-            let ts = read_timestamps(&ts_path)?;
-            let png_dir = root.join("disparity").join("event");
-            let mut pngs: Vec<PathBuf> = std::fs::read_dir(&png_dir)
-                .map_err(io_err(&png_dir))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|e| e == "png"))
-                .collect();
-            pngs.sort();
-            if pngs.len() != ts.len() {
-                return Err(format_err(
-                    &ts_path,
-                    format!("{} timestamps but {} PNGs in {}", ts.len(), pngs.len(), png_dir.display()),
-                ));
-            }
-            gt_pngs = pngs;
-            ts.iter().enumerate().map(|(i, &t)| (t, Some(i), None)).collect()
+            let frames = ground_truth_frames(root)?;
+            let targets = frames.iter().enumerate().map(|(i, &(t, _))| (t, Some(i), None)).collect();
+            gt_pngs = frames.into_iter().map(|(_, p)| p).collect();
+            targets
         } else {
             Vec::new()
         };
@@ -383,6 +392,11 @@ impl WindowSource for DsecSequence {
         let (t0, t1) = (spec.t_end_us - self.window_us, spec.t_end_us);
         let left = self.left.read_window(t0, t1, &mut self.drops.outside_sensor)?;
         let right = self.right.read_window(t0, t1, &mut self.drops.outside_sensor)?;
+        let name = match (spec.gt_index, spec.file_index) {
+            (Some(i), _) => self.gt_pngs[i].file_stem().map(|s| s.to_string_lossy().into_owned()),
+            (None, Some(f)) => Some(format!("{f:06}")),
+            (None, None) => None,
+        };
         let gt = match spec.gt_index {
             Some(i) => {
                 let d = read_disparity_png(&self.gt_pngs[i])?;
@@ -406,6 +420,7 @@ impl WindowSource for DsecSequence {
             right,
             gt,
             file_index: spec.file_index,
+            name,
         };
         self.next += 1;
         Ok(Some(w))

@@ -134,6 +134,9 @@ pub struct DropCounts {
     /// its voxel grid is zeros).
     pub empty_left_windows: u64,
     pub empty_right_windows: u64,
+    /// Words or records of an event file the decoder skipped (Prophesee RAW: see
+    /// `prophesee`'s documentation for which).
+    pub skipped_words: u64,
 }
 
 /// One time step of a stereo stream: the events of both cameras in `[t_start_us, t_end_us)`.
@@ -149,6 +152,9 @@ pub struct StereoWindow {
     pub gt: Option<Disparity>,
     /// DSEC test sequences: the `file_index` of the test csv row this window answers.
     pub file_index: Option<u32>,
+    /// The dataset's name of the frame this window answers, where it has one (DSEC: the
+    /// ground-truth PNG's stem, `000002`; test rows: the file index, six digits).
+    pub name: Option<String>,
 }
 
 /// A source of time-ordered stereo windows (DSEC sequence, MVSEC hdf5, AEDAT4 pair, npz).

@@ -1,5 +1,5 @@
 //! Events in, voxel grids out: readers that yield time-ordered stereo windows (DSEC, MVSEC,
-//! AEDAT4, npz/npy), the voxel grid E_t, disparity PNG I/O and the DSEC submission writer.
+//! AEDAT4, Prophesee RAW EVT 2.0 / 3.0, npz/npy), the voxel grid E_t, disparity PNG I/O and the DSEC submission writer.
 //! See docs/events.md.
 
 pub mod aedat4;
@@ -9,7 +9,10 @@ pub mod events;
 pub mod frames;
 pub mod memory;
 pub mod mvsec;
+pub mod open;
 pub mod png_io;
+pub mod prophesee;
+mod stream;
 pub mod submission;
 pub mod voxel;
 
@@ -18,4 +21,5 @@ pub use events::{
     plan_continuous, plan_windows, Disparity, DropCounts, Events, Schedule, SensorSize, StereoWindow, WindowSource,
     WindowSpec, Windows,
 };
+pub use stream::EventChunks;
 pub use voxel::{voxel_grid, VoxelDrops, VoxelGrid, VoxelGridder};

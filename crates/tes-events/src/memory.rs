@@ -97,7 +97,7 @@ impl WindowSource for MemoryPair {
         let right = Self::take(&self.right, &mut self.cursor.1, t0, t1);
         self.drops.empty_left_windows += left.is_empty() as u64;
         self.drops.empty_right_windows += right.is_empty() as u64;
-        let w = StereoWindow { index: self.index, t_start_us: t0, t_end_us: t1, left, right, gt: None, file_index: None };
+        let w = StereoWindow { index: self.index, t_start_us: t0, t_end_us: t1, left, right, gt: None, file_index: None, name: None };
         self.index += 1;
         self.next_t0 = t1;
         Ok(Some(w))

@@ -94,8 +94,7 @@ impl MvsecCamera {
 pub struct MvsecSequence {
     left: MvsecCamera,
     right: MvsecCamera,
-    depth: hdf5::Dataset,
-    depth_path: PathBuf,
+    gt: MvsecGroundTruth,
     plan: Vec<WindowSpec>,
     next: usize,
     window_us: i64,
@@ -123,6 +122,38 @@ impl MvsecSequence {
         let f = hdf5::File::open(data).map_err(h5_err(data))?;
         let left = open_events(&f, data, Camera::Left)?;
         let right = open_events(&f, data, Camera::Right)?;
+        let gt = MvsecGroundTruth::open(gt)?;
+        let n = gt.len();
+        let (start, end) = opts.frames.unwrap_or((0, n));
+        if start > end || end > n {
+            return Err(EventsError::InvalidArgument(format!("frames {start}..{end} outside the {n} depth frames")));
+        }
+        let targets: Vec<(i64, Option<usize>, Option<u32>)> =
+            (start..end).map(|i| (gt.timestamps_us[i], Some(i), None)).collect();
+        let plan = plan_windows(&targets, opts.schedule)?;
+        Ok(MvsecSequence {
+            left,
+            right,
+            gt,
+            plan,
+            next: 0,
+            window_us: opts.window_us,
+            drops: DropCounts::default(),
+        })
+    }
+}
+
+/// The depth ground truth of an MVSEC `*_gt.hdf5` (`davis/left/depth_image_rect` with
+/// `depth_image_rect_ts`), as disparity, one frame at a time.
+pub struct MvsecGroundTruth {
+    depth: hdf5::Dataset,
+    path: PathBuf,
+    /// Each depth frame's time on the reader's clock ([`seconds_to_us`]).
+    pub timestamps_us: Vec<i64>,
+}
+
+impl MvsecGroundTruth {
+    pub fn open(gt: &Path) -> Result<Self> {
         let g = hdf5::File::open(gt).map_err(h5_err(gt))?;
         let missing = |what: &str| EventsError::Missing { path: gt.into(), what: format!("dataset `{what}`") };
         let depth = g.dataset("davis/left/depth_image_rect").map_err(|_| missing("davis/left/depth_image_rect"))?;
@@ -140,34 +171,21 @@ impl MvsecSequence {
                 ))
             }
         }
-        let (start, end) = opts.frames.unwrap_or((0, ts.len()));
-        if start > end || end > ts.len() {
-            return Err(EventsError::InvalidArgument(format!(
-                "frames {start}..{end} outside the {} depth frames",
-                ts.len()
-            )));
-        }
-        let targets: Vec<(i64, Option<usize>, Option<u32>)> =
-            (start..end).map(|i| (seconds_to_us(ts[i]), Some(i), None)).collect();
-        let plan = plan_windows(&targets, opts.schedule)?;
-        Ok(MvsecSequence {
-            left,
-            right,
-            depth,
-            depth_path: gt.into(),
-            plan,
-            next: 0,
-            window_us: opts.window_us,
-            drops: DropCounts::default(),
-        })
+        Ok(MvsecGroundTruth { depth, path: gt.into(), timestamps_us: ts.iter().map(|&t| seconds_to_us(t)).collect() })
     }
 
-    fn read_gt(&self, i: usize) -> Result<Disparity> {
+    pub fn len(&self) -> usize {
+        self.timestamps_us.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.timestamps_us.is_empty()
+    }
+
+    /// Frame `i` as disparity `19.941772 / depth` (NaN where there is no ground truth).
+    pub fn disparity(&self, i: usize) -> Result<Disparity> {
         let (h, w) = (MVSEC_SIZE.height, MVSEC_SIZE.width);
-        let d = self
-            .depth
-            .read_slice::<f64, _, ndarray::Ix3>((i..i + 1, 0..h, 0..w))
-            .map_err(h5_err(&self.depth_path))?;
+        let d = self.depth.read_slice::<f64, _, ndarray::Ix3>((i..i + 1, 0..h, 0..w)).map_err(h5_err(&self.path))?;
         let values = d
             .iter()
             .map(|&z| {
@@ -194,10 +212,10 @@ impl WindowSource for MvsecSequence {
         let (t0, t1) = (spec.t_end_us - self.window_us, spec.t_end_us);
         let left = self.left.read_window(t0, t1, MVSEC_SIZE, &mut self.drops.outside_sensor)?;
         let right = self.right.read_window(t0, t1, MVSEC_SIZE, &mut self.drops.outside_sensor)?;
-        let gt = spec.gt_index.map(|i| self.read_gt(i)).transpose()?;
+        let gt = spec.gt_index.map(|i| self.gt.disparity(i)).transpose()?;
         self.drops.empty_left_windows += left.is_empty() as u64;
         self.drops.empty_right_windows += right.is_empty() as u64;
-        let w = StereoWindow { index: self.next, t_start_us: t0, t_end_us: t1, left, right, gt, file_index: None };
+        let w = StereoWindow { index: self.next, t_start_us: t0, t_end_us: t1, left, right, gt, file_index: None, name: None };
         self.next += 1;
         Ok(Some(w))
     }

@@ -226,10 +226,17 @@ pub fn render(r: &Report) -> String {
         let _ = writeln!(s, "package format {v}");
     }
     if !r.config.is_null() {
-        let _ = writeln!(s, "config: {}", r.config);
+        // The config's `input_height` / `input_width` are the network's nominal size (260 x 346
+        // for MVSEC), not what this graph takes: that is `input` below, so they are left out here.
+        let mut config = r.config.clone();
+        if let (Some(c), Some(_)) = (config.as_object_mut(), r.input) {
+            c.remove("input_height");
+            c.remove("input_width");
+        }
+        let _ = writeln!(s, "config: {config}");
     }
     if let Some(i) = r.input {
-        let _ = writeln!(s, "input: {}x{} padded to {}x{}", i.height, i.width, i.padded_height, i.padded_width);
+        let _ = writeln!(s, "input: {}x{} padded to {}x{} (the sensor size this package takes)", i.height, i.width, i.padded_height, i.padded_width);
     }
     let _ = writeln!(s, "graph inputs:");
     for t in &r.inputs {

@@ -22,13 +22,15 @@
 //!   on any threads. Each stream owns its state and buffers; results do not depend on how
 //!   streams are spread over threads (tested bit for bit).
 //! * ONNX Runtime is loaded from [`ModelOptions::ort_library`], else `ORT_DYLIB_PATH`; without
-//!   either, [`RuntimeError::OrtLibraryMissing`] says how to provide it.
+//!   either, [`RuntimeError::OrtLibraryMissing`] says how to provide it. [`locate`] finds one
+//!   on the machine (what the `tes` command does).
 //!
 //! See docs/runtime.md.
 
 mod engine;
 pub mod error;
 pub mod golden;
+pub mod locate;
 mod model;
 pub mod ort_env;
 mod stream;

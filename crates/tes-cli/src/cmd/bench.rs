@@ -11,15 +11,18 @@ use std::path::PathBuf;
 use std::time::Duration;
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
+use super::common::{backend_parser, choose_backends, mode_parser};
+
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// Model package directory
     pub package: PathBuf,
-    /// Backends (comma separated)
-    #[arg(long, value_delimiter = ',', default_value = "ort,tract")]
+    /// Backends, comma separated (default: ort,tract; tract alone when no ONNX Runtime library
+    /// is found)
+    #[arg(long, value_delimiter = ',', value_parser = backend_parser())]
     pub backend: Vec<Backend>,
-    /// Modes (comma separated)
-    #[arg(long, value_delimiter = ',', default_value = "split,fused")]
+    /// Modes, comma separated
+    #[arg(long, value_delimiter = ',', value_parser = mode_parser(), default_value = "split,fused")]
     pub mode: Vec<Mode>,
     /// Temporal frames timed per configuration (after one warm-up frame)
     #[arg(long, default_value_t = 10)]
@@ -33,14 +36,19 @@ pub struct BenchArgs {
     /// Skip PyTorch eager and onnxruntime-Python
     #[arg(long)]
     pub no_python: bool,
+    /// Python with tes_export, torch and onnxruntime for the comparison (default: $TES_PYTHON,
+    /// the repository's .venv, then python3)
+    #[arg(long, value_name = "FILE")]
+    pub python: Option<PathBuf>,
     /// Temporal frames timed in Python (torch eager is slow)
     #[arg(long, default_value_t = 3)]
     pub python_frames: usize,
     /// Print JSON on stdout
     #[arg(long)]
     pub json: bool,
-    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH)
-    #[arg(long)]
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH, then the onnxruntime wheel of
+    /// the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
 }
 
@@ -99,8 +107,8 @@ fn inputs(model: &Model, n: usize) -> Vec<(ArrayD<f32>, ArrayD<f32>)> {
         .collect()
 }
 
-fn bench_one(args: &BenchArgs, backend: Backend, mode: Mode) -> Result<serde_json::Value> {
-    let opts = ModelOptions { mode, intra_threads: args.threads, ort_library: args.ort_lib.clone(), ..Default::default() };
+fn bench_one(args: &BenchArgs, backend: Backend, mode: Mode, ort_library: Option<PathBuf>) -> Result<serde_json::Value> {
+    let opts = ModelOptions { mode, intra_threads: args.threads.max(1), ort_library, ..Default::default() };
     let t0 = std::time::Instant::now();
     let model = Model::load(&args.package, backend, &opts).with_context(|| format!("loading {}", args.package.display()))?;
     let load_ms = ms(t0.elapsed());
@@ -154,20 +162,23 @@ fn bench_one(args: &BenchArgs, backend: Backend, mode: Mode) -> Result<serde_jso
     }))
 }
 
-fn python() -> PathBuf {
-    std::env::var_os("TES_PYTHON").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("python3"))
+/// The Python of the comparison: `--python`, else as `tes demo` finds it (`$TES_PYTHON`, the
+/// repository's `.venv`, `python3`).
+fn python(args: &BenchArgs) -> PathBuf {
+    args.python.clone().unwrap_or_else(|| tes_runtime::locate::python(tes_runtime::locate::repo_root().as_deref()))
 }
 
 fn bench_python(args: &BenchArgs) -> Result<serde_json::Value> {
-    let out = std::process::Command::new(python())
+    let py = python(args);
+    let out = std::process::Command::new(&py)
         .args(["-m", "tes_export.bench", "--package"])
         .arg(&args.package)
         .args(["--frames", &args.python_frames.to_string(), "--first", "2", "--threads", &args.threads.to_string()])
         .stderr(std::process::Stdio::inherit())
         .output()
-        .with_context(|| format!("running {} -m tes_export.bench (set TES_PYTHON)", python().display()))?;
+        .with_context(|| format!("running {} -m tes_export.bench (--python or TES_PYTHON picks another)", py.display()))?;
     if !out.status.success() {
-        bail!("{} -m tes_export.bench failed ({})", python().display(), out.status);
+        bail!("{} -m tes_export.bench failed ({}); is tes_export installed there (pip install -e export)?", py.display(), out.status);
     }
     let text = String::from_utf8_lossy(&out.stdout);
     let line = text.lines().last().unwrap_or("");
@@ -175,10 +186,11 @@ fn bench_python(args: &BenchArgs) -> Result<serde_json::Value> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
+    let (backends, ort_library) = choose_backends(&args.backend, &[Backend::Ort, Backend::Tract], args.ort_lib.as_deref())?;
     let mut results = Vec::new();
-    for &b in &args.backend {
+    for &b in &backends {
         for &m in &args.mode {
-            let r = bench_one(&args, b, m).with_context(|| format!("{} {}", b.name(), m.name()))?;
+            let r = bench_one(&args, b, m, ort_library.clone()).with_context(|| format!("{} {}", b.name(), m.name()))?;
             if !args.json {
                 eprintln!(
                     "{:5} {:5}: temporal {:8.1} ms/frame ({:.2} FPS), first {:8.1} ms, peak RSS {:.0} MiB",
@@ -196,7 +208,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
             results.push(r);
         }
     }
-    let python = if args.no_python { None } else { Some(bench_python(&args)?) };
+    // The Rust figures stand without the comparison: a Python that cannot run it is said, not fatal.
+    let (python, python_error) = if args.no_python {
+        (None, Some("skipped (--no-python)".to_string()))
+    } else {
+        match bench_python(&args) {
+            Ok(p) => (Some(p), None),
+            Err(e) => {
+                let why = format!("{e:#}");
+                eprintln!("note: no PyTorch / onnxruntime-Python comparison: {why}");
+                (None, Some(why))
+            }
+        }
+    };
     let get = |b: &str, m: &str, k: &str| {
         results
             .iter()
@@ -229,7 +253,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
         }
     }
-    let report = json!({"package": args.package, "threads": args.threads, "runtime": results, "python": python, "ratios": ratios});
+    let report = json!({
+        "package": args.package,
+        "threads": args.threads,
+        "runtime": results,
+        "python": python,
+        "python_error": python_error,
+        "ratios": ratios,
+    });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -8,34 +8,40 @@ use std::path::PathBuf;
 use tes_runtime::golden::{compare, golden_frames, run_clip, Comparison, Frame, GoldenClip, Tolerance};
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
+use super::common::{backend_parser, choose_backends, mode_parser};
+
 #[derive(Args, Debug)]
 pub struct ConformanceArgs {
     /// Model package directory with a golden clip
     pub package: PathBuf,
     /// Compare against this golden file instead of the package's
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub golden: Option<PathBuf>,
-    /// Backends to run (comma separated)
-    #[arg(long, value_delimiter = ',', default_value = "ort,tract")]
+    /// Backends to run, comma separated (default: ort,tract; tract alone when no ONNX Runtime
+    /// library is found)
+    #[arg(long, value_delimiter = ',', value_parser = backend_parser())]
     pub backends: Vec<Backend>,
-    /// Modes to run (comma separated)
-    #[arg(long, value_delimiter = ',', default_value = "split,fused")]
+    /// Modes to run, comma separated
+    #[arg(long, value_delimiter = ',', value_parser = mode_parser(), default_value = "split,fused")]
     pub modes: Vec<Mode>,
     /// Disparity tolerance, pixels
     #[arg(long, default_value_t = 1e-4)]
     pub disparity_tol: f64,
-    /// Other tensors: |a - b| <= abs + rel * max|golden|
+    /// Other tensors, absolute part: |a - b| <= abs + rel * max|golden|
     #[arg(long, default_value_t = 1e-4)]
     pub abs_tol: f64,
+    /// Other tensors, relative part (of the golden tensor's largest magnitude)
     #[arg(long, default_value_t = 1e-4)]
     pub rel_tol: f64,
     /// Print the report as JSON on stdout
     #[arg(long)]
     pub json: bool,
+    /// Intra-op threads (ONNX Runtime and the Rust kernels)
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH)
-    #[arg(long)]
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH, then the onnxruntime wheel of
+    /// the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
 }
 
@@ -58,13 +64,14 @@ pub fn run(args: ConformanceArgs) -> Result<()> {
     let mut runs: Vec<(String, Vec<Frame>)> = Vec::new();
     let mut report_runs = Vec::new();
     let mut failures = Vec::new();
-    for &backend in &args.backends {
+    let (backends, ort_library) = choose_backends(&args.backends, &[Backend::Ort, Backend::Tract], args.ort_lib.as_deref())?;
+    for &backend in &backends {
         for &mode in &args.modes {
             let label = format!("{}-{}", backend.name(), mode.name());
             let opts = ModelOptions {
                 mode,
-                intra_threads: args.threads,
-                ort_library: args.ort_lib.clone(),
+                intra_threads: args.threads.max(1),
+                ort_library: ort_library.clone(),
                 trace: true,
                 ..Default::default()
             };

@@ -1,9 +1,10 @@
-//! `tes demo`: the shipped model on a built-in synthetic stereo event sequence.
+//! `tes demo`: the shipped model on the built-in synthetic stereo event sequence.
 //!
-//! The sequence is made by the project's generator (`python -m tes_export synth`, fixed seed) in
-//! the DSEC layout, read back through the DSEC reader and voxelised in Rust, exactly as a user's
-//! recording would be. Writes, per window, a colour PNG of the prediction beside the ground
-//! truth, and prints the metrics and the frame rate.
+//! The sequence (`models/demo-sequence`, 0.7 MB) is the project's generator's output (`python -m
+//! tes_export synth`, fixed seed) in the DSEC layout, shipped so that the demo needs neither
+//! Python nor torch; it is read through the DSEC reader and voxelised in Rust, exactly as a
+//! user's recording would be. Writes, per window, a colour PNG of the prediction beside the
+//! ground truth, and prints the metrics and the frame rate.
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
@@ -14,6 +15,7 @@ use tes_events::{dsec, SensorSize, VoxelGridder, WindowSource};
 use tes_metrics::{DsecEvaluator, MvsecEvaluator};
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
+use super::common::{backend_parser, choose_backend, mode_parser};
 use super::run::{turbo, write_rgb_png, Staging};
 
 /// The shipped model the demo runs, relative to the repository root: the exported graph and its
@@ -21,91 +23,55 @@ use super::run::{turbo, write_rgb_png, Staging};
 /// so it is built, not committed) goes to `target/models/`.
 const SHIPPED_MODEL: &str = "models/mvsec-synthetic";
 const SHIPPED_PACKAGE: &str = "target/models/mvsec-synthetic";
-/// The built-in sequence: the generator's seed and length.
-const DEMO_SEED: u64 = 20240924;
-const DEMO_SECONDS: f64 = 2.0;
+/// The built-in sequence (models/demo-sequence/README.md says how it was made).
+const DEMO_SEQUENCE: &str = "models/demo-sequence";
 
 #[derive(Args, Debug)]
 pub struct DemoArgs {
     /// Output directory (must not exist)
-    #[arg(long, default_value = "out/demo")]
+    #[arg(long, default_value = "out/demo", value_name = "DIR")]
     pub out: PathBuf,
     /// Model package (default: the shipped models/mvsec-synthetic)
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     pub package: Option<PathBuf>,
-    /// A DSEC-layout sequence folder to use instead of generating the built-in one
-    #[arg(long)]
+    /// A DSEC-layout sequence folder to use instead of the built-in models/demo-sequence
+    #[arg(long, value_name = "DIR")]
     pub sequence: Option<PathBuf>,
-    #[arg(long, default_value = "ort")]
-    pub backend: Backend,
-    #[arg(long, default_value = "split")]
+    /// Runtime of the standard ONNX ops (default: ort when an ONNX Runtime library is found,
+    /// else tract)
+    #[arg(long, value_parser = backend_parser())]
+    pub backend: Option<Backend>,
+    /// split: the package's subgraphs with the Rust kernels between them; fused: the whole graph
+    /// in one session, custom ops registered
+    #[arg(long, value_parser = mode_parser(), default_value = "split")]
     pub mode: Mode,
     /// Intra-op threads (ONNX Runtime and the Rust kernels)
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-    /// Python with tes_export installed, for the generator (default: $TES_PYTHON, the
-    /// repository's .venv, then python3)
-    #[arg(long)]
-    pub python: Option<PathBuf>,
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH, then the onnxruntime wheel of
+    /// the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
+    pub ort_lib: Option<PathBuf>,
 }
 
 /// The repository root: $TES_ROOT, else the first ancestor of the working directory or of this
-/// executable that holds the shipped model.
+/// executable that holds the shipped model and sequence.
 fn repo_root() -> Result<PathBuf> {
-    if let Some(r) = std::env::var_os("TES_ROOT") {
+    if let Some(r) = std::env::var_os("TES_ROOT").filter(|r| !r.is_empty()) {
         return Ok(PathBuf::from(r));
     }
     let mut starts = vec![std::env::current_dir()?];
-    if let Ok(exe) = std::env::current_exe() {
+    if let Ok(exe) = std::env::current_exe().and_then(|e| e.canonicalize()) {
         starts.push(exe);
     }
     for start in starts {
         for dir in start.ancestors() {
-            if dir.join(SHIPPED_MODEL).join("model.onnx").exists() {
+            if dir.join(SHIPPED_MODEL).join("model.onnx").exists() && dir.join(DEMO_SEQUENCE).is_dir() {
                 return Ok(dir.to_path_buf());
             }
         }
     }
-    bail!("cannot find {SHIPPED_MODEL}: run from the repository, set TES_ROOT, or pass --package")
-}
-
-fn python(args: &DemoArgs, root: &Path) -> PathBuf {
-    if let Some(p) = &args.python {
-        return p.clone();
-    }
-    if let Some(p) = std::env::var_os("TES_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = root.join(".venv/bin/python");
-    if venv.exists() {
-        return venv;
-    }
-    PathBuf::from("python3")
-}
-
-/// Generates the built-in sequence into `dir` and returns its folder.
-fn generate_sequence(py: &Path, dir: &Path, size: (u32, u32)) -> Result<PathBuf> {
-    let status = std::process::Command::new(py)
-        .args(["-m", "tes_export", "synth", "--sequences", "1"])
-        .arg("--seed")
-        .arg(DEMO_SEED.to_string())
-        .arg("--duration-s")
-        .arg(DEMO_SECONDS.to_string())
-        .arg("--size")
-        .arg(format!("{}x{}", size.0, size.1))
-        .arg("--out")
-        .arg(dir)
-        .stdout(std::process::Stdio::null())
-        .status()
-        .with_context(|| format!("running {} -m tes_export synth", py.display()))?;
-    if !status.success() {
-        bail!("the synthetic generator failed ({status}); is tes_export installed for {}? (pip install -e export)", py.display());
-    }
-    let seq = std::fs::read_dir(dir)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .find(|p| p.join("events").is_dir())
-        .ok_or_else(|| anyhow!("the generator wrote no sequence into {}", dir.display()))?;
-    Ok(seq)
+    bail!("cannot find {SHIPPED_MODEL} and {DEMO_SEQUENCE}: run from the repository, set TES_ROOT, or pass --package and --sequence")
 }
 
 /// Prediction beside ground truth, one colour ramp for both (invalid ground truth black).
@@ -151,33 +117,43 @@ fn shipped_package(root: &Path) -> Result<PathBuf> {
 }
 
 pub fn run(args: DemoArgs) -> Result<()> {
-    let root = repo_root().or_else(|e| args.package.as_ref().map(|_| PathBuf::from(".")).ok_or(e))?;
+    let root = match (&args.package, &args.sequence) {
+        (Some(_), Some(_)) => repo_root().unwrap_or_else(|_| PathBuf::from(".")),
+        _ => repo_root()?,
+    };
     let package = match &args.package {
         Some(p) => p.clone(),
         None => shipped_package(&root)?,
     };
-    let options = ModelOptions { mode: args.mode, intra_threads: args.threads, ..Default::default() };
-    let model = Model::load(&package, args.backend, &options)
+    let (backend, ort_library) = choose_backend(args.backend, args.ort_lib.as_deref())?;
+    let options = ModelOptions { mode: args.mode, intra_threads: args.threads.max(1), ort_library, ..Default::default() };
+    let model = Model::load(&package, backend, &options)
         .with_context(|| format!("loading {}", package.display()))?;
     let size = model.input_size();
     let max_disp = model.config().get("max_disp").and_then(|v| v.as_f64()).unwrap_or(48.0) as f32;
     let (h, w) = (size.height as usize, size.width as usize);
 
     let staging = Staging::new(&args.out)?;
-    // Removed on every exit path; the sequence is an input, not part of the output.
-    let tmp = tempfile::tempdir().context("creating a scratch directory")?;
     let seq = match &args.sequence {
         Some(s) => s.clone(),
         None => {
-            eprintln!("generating the built-in synthetic sequence ({h}x{w}, {DEMO_SECONDS} s, seed {DEMO_SEED})");
-            generate_sequence(&python(&args, &root), tmp.path(), (size.height as u32, size.width as u32))?
+            let seq = root.join(DEMO_SEQUENCE);
+            eprintln!("built-in sequence: {} (synthetic, 2 s at 72x96, shipped)", seq.display());
+            seq
         }
     };
-    let opts = dsec::DsecOptions { sensor: SensorSize { height: h, width: w }, ..Default::default() };
-    let mut src = dsec::DsecSequence::open(&seq, &opts).with_context(|| format!("opening {}", seq.display()))?;
-    if src.sensor_size() != (SensorSize { height: h, width: w }) {
-        bail!("sequence is {:?}, the model takes {h}x{w}", src.sensor_size());
+    let sensor = dsec::sequence_sensor_size(&seq).with_context(|| format!("opening {}", seq.display()))?;
+    if sensor != (SensorSize { height: h, width: w }) {
+        bail!(
+            "the sequence {} is {}x{}, the model takes {h}x{w}{}",
+            seq.display(),
+            sensor.height,
+            sensor.width,
+            if args.sequence.is_none() { " (give a sequence of its size with --sequence)" } else { "" }
+        );
     }
+    let opts = dsec::DsecOptions { sensor, ..Default::default() };
+    let mut src = dsec::DsecSequence::open(&seq, &opts).with_context(|| format!("opening {}", seq.display()))?;
     let mut gridder = VoxelGridder::new(model.bins(), h, w)?;
     let mut stream = model.stream();
     let mut mvsec = MvsecEvaluator::default();
@@ -213,7 +189,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     staging.commit()?;
 
     let fps = |d: Duration| frames as f64 / d.as_secs_f64();
-    println!("TES demo: {} ({} {}), {frames} windows of 50 ms, {h}x{w}", package.display(), args.backend.name(), args.mode.name());
+    println!("TES demo: {} ({} {}), {frames} windows of 50 ms, {h}x{w}", package.display(), backend.name(), args.mode.name());
     println!("  wrote {}/NNNNNN.png (left: prediction, right: ground truth)", args.out.display());
     if let Some(m) = mvsec.summary().mean_over_frames {
         println!(

@@ -6,3 +6,4 @@ pub mod run;
 pub mod bench;
 pub mod conformance;
 pub mod demo;
+mod common;

@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use tes_events::{SensorSize, WindowSource};
 use tes_runtime::{Backend, Mode, Model, ModelOptions, Stream};
 
+use super::common::{backend_parser, choose_backend, mode_parser};
+
 #[derive(Args, Debug)]
 pub struct RunArgs {
     /// Model package directory (`tes convert` output)
@@ -15,18 +17,23 @@ pub struct RunArgs {
     /// Input: a voxel-grid sequence (`.npy` [T,2,B,H,W], or `.safetensors` with `voxel_left`,
     /// `voxel_right` [T,B,H,W] and optionally `t_us` [T]), a DSEC sequence folder, an MVSEC
     /// `*_data.hdf5` (its `*_gt.hdf5` beside it, else the same file), an `.npz` event pair, or
-    /// two AEDAT4 (or per-camera `.npy` / `.npz` event) files (`L,R` or `--events L --events-right R`)
-    #[arg(long)]
+    /// two files, left and right (`L,R` or `--events L --events-right R`): AEDAT4, Prophesee
+    /// RAW (EVT 2.0 / 3.0), or per-camera `.npy` [N, 4] / `.npz` events
+    #[arg(long, value_name = "SOURCE")]
     pub events: String,
-    /// Right camera's AEDAT4 (or `.npy` / `.npz`) file (with `--events` the left one)
-    #[arg(long)]
+    /// Right camera's file (with `--events` the left one): `.aedat4`, `.raw`, `.npy` or `.npz`
+    #[arg(long, value_name = "FILE")]
     pub events_right: Option<PathBuf>,
     /// Output directory (must not exist; written to a temporary sibling, then renamed)
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value = "ort")]
-    pub backend: Backend,
-    #[arg(long, default_value = "split")]
+    /// Runtime of the standard ONNX ops (default: ort when an ONNX Runtime library is found,
+    /// else tract)
+    #[arg(long, value_parser = backend_parser())]
+    pub backend: Option<Backend>,
+    /// split: the package's subgraphs with the Rust kernels between them; fused: the whole graph
+    /// in one session, custom ops registered
+    #[arg(long, value_parser = mode_parser(), default_value = "split")]
     pub mode: Mode,
     /// Also write colour-mapped disparity PNGs (color/)
     #[arg(long)]
@@ -44,8 +51,9 @@ pub struct RunArgs {
     /// Intra-op threads (ONNX Runtime and the Rust kernels)
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH)
-    #[arg(long)]
+    /// ONNX Runtime shared library (default: $ORT_DYLIB_PATH, then the onnxruntime wheel of
+    /// the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
     /// Window length of event inputs, microseconds
     #[arg(long, default_value_t = 50_000)]
@@ -58,6 +66,8 @@ struct Frame {
     right: ArrayD<f32>,
     t_us: Option<i64>,
     file_index: Option<u32>,
+    /// The dataset's name of the frame (DSEC: its ground-truth PNG's stem), for the file names.
+    name: Option<String>,
 }
 
 /// Where frames come from.
@@ -87,6 +97,7 @@ impl Source {
                     right: right.index_axis(ndarray::Axis(0), i).to_owned(),
                     t_us: t_us.as_ref().map(|t| t[i]),
                     file_index: None,
+                    name: None,
                 }))
             }
             Source::Events { src, gridder, sensor, outside_grid } => {
@@ -99,7 +110,7 @@ impl Source {
                 };
                 let left = grid(&w.left)?;
                 let right = grid(&w.right)?;
-                Ok(Some(Frame { left, right, t_us: Some(w.t_end_us), file_index: w.file_index }))
+                Ok(Some(Frame { left, right, t_us: Some(w.t_end_us), file_index: w.file_index, name: w.name }))
             }
         }
     }
@@ -108,8 +119,9 @@ impl Source {
     fn drops_summary(&self) -> Option<String> {
         let Source::Events { src, outside_grid, .. } = self else { return None };
         let d = src.drops();
+        let skipped = if d.skipped_words > 0 { format!("; skipped {} undecodable word(s)", d.skipped_words) } else { String::new() };
         Some(format!(
-            "dropped {} event(s) outside the sensor and {} outside the voxel grid; {} empty left, {} empty right window(s)",
+            "dropped {} event(s) outside the sensor and {} outside the voxel grid; {} empty left, {} empty right window(s){skipped}",
             d.outside_sensor, outside_grid, d.empty_left_windows, d.empty_right_windows
         ))
     }
@@ -146,19 +158,6 @@ fn read_voxel_safetensors(path: &Path) -> Result<(ArrayD<f32>, ArrayD<f32>, Opti
     Ok((left, right, t))
 }
 
-fn mvsec_gt_path(data: &Path) -> PathBuf {
-    let name = data.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    for (a, b) in [("_data.hdf5", "_gt.hdf5"), ("_data.h5", "_gt.h5")] {
-        if let Some(stem) = name.strip_suffix(a) {
-            let gt = data.with_file_name(format!("{stem}{b}"));
-            if gt.exists() {
-                return gt;
-            }
-        }
-    }
-    data.to_path_buf()
-}
-
 fn extension(p: &Path) -> String {
     p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default()
 }
@@ -170,36 +169,24 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
     let size = model.input_size();
     let sensor = SensorSize { height: size.height as usize, width: size.width as usize };
     let bins = model.bins();
-    let (first, second): (PathBuf, Option<PathBuf>) = match (&args.events_right, args.events.split_once(',')) {
-        (Some(r), _) => (PathBuf::from(&args.events), Some(r.clone())),
-        (None, Some((l, r))) => (PathBuf::from(l), Some(PathBuf::from(r))),
-        (None, None) => (PathBuf::from(&args.events), None),
+    let paths: Vec<PathBuf> = match (&args.events_right, args.events.split_once(',')) {
+        (Some(r), _) => vec![PathBuf::from(&args.events), r.clone()],
+        (None, Some((l, r))) => vec![PathBuf::from(l), PathBuf::from(r)],
+        (None, None) => vec![PathBuf::from(&args.events)],
     };
-    let ext = extension(&first);
-    let events_source = |src: Box<dyn WindowSource>| -> Result<Source> {
-        let s = src.sensor_size();
-        if s != sensor {
-            bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
-        }
-        Ok(Source::Events { src, gridder: tes_events::VoxelGridder::new(bins, s.height, s.width)?, sensor: s, outside_grid: 0 })
-    };
-    let is_dsec = second.is_none() && first.is_dir();
+    let first = &paths[0];
+    let is_dsec = paths.len() == 1 && first.is_dir();
     if !is_dsec && args.dsec_submission.is_some() {
         bail!("--dsec-submission needs a DSEC sequence folder as --events");
     }
     if !is_dsec && args.test_csv.is_some() {
         bail!("--test-csv needs a DSEC sequence folder as --events");
     }
-    if let Some(right) = second {
-        let per_camera = |p: &Path| matches!(extension(p).as_str(), "npy" | "npz");
-        let src: Box<dyn WindowSource> = if per_camera(&first) && per_camera(&right) {
-            // One event file per camera (.npy [N, 4] or .npz x, y, t, p): no size inside, the model's.
-            Box::new(tes_events::memory::open_camera_files(&first, &right, sensor, args.window_us)?)
-        } else {
-            Box::new(tes_events::aedat4::Aedat4Pair::open(&first, &right, args.window_us)?)
-        };
-        return Ok((events_source(src)?, None));
+    if paths.len() == 1 && matches!(extension(first).as_str(), "npy" | "safetensors") {
+        return Ok((voxel_source(first)?, None));
     }
+    let mut tests = None;
+    let mut opts = tes_events::open::OpenOptions { window_us: args.window_us, sensor: Some(sensor), ..Default::default() };
     if is_dsec {
         let name = first
             .canonicalize()
@@ -207,68 +194,65 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
-        // The rectified frame is the rectify map's (480 x 640 for DSEC itself); events_source
-        // checks it against the model's.
-        let s = tes_events::dsec::sequence_sensor_size(&first)?;
+        // The rectified frame is the rectify map's (480 x 640 for DSEC itself); the size check
+        // below compares it with the model's.
+        let s = tes_events::dsec::sequence_sensor_size(first)?;
         let dsec_size = tes_events::dsec::DSEC_SIZE;
         if args.dsec_submission.is_some() && s != dsec_size {
             bail!("--dsec-submission: the benchmark takes {}x{} disparity, this sequence is {}x{}", dsec_size.height, dsec_size.width, s.height, s.width);
         }
-        let test_csv = match &args.test_csv {
+        opts.test_csv = match &args.test_csv {
             Some(p) if p.is_dir() => Some(p.join(format!("{name}.csv"))),
             Some(p) => Some(p.clone()),
             None => None,
         };
-        let opts = tes_events::dsec::DsecOptions { window_us: args.window_us, sensor: s, test_csv: test_csv.clone(), ..Default::default() };
-        let seq = tes_events::dsec::DsecSequence::open(&first, &opts)?;
-        let tests = if args.dsec_submission.is_some() {
-            let csv = test_csv.unwrap_or_else(|| first.join("test_timestamps.csv"));
+        if args.dsec_submission.is_some() {
+            let csv = opts.test_csv.clone().unwrap_or_else(|| first.join("test_timestamps.csv"));
             let rows = tes_events::dsec::read_test_csv(&csv)
                 .with_context(|| format!("--dsec-submission needs the sequence's test csv (--test-csv, or {})", first.join("test_timestamps.csv").display()))?;
             let mut set = tes_events::submission::TestSet::new();
             set.insert(name.clone(), rows);
-            Some((name, set))
-        } else {
-            None
-        };
-        return Ok((events_source(Box::new(seq))?, tests));
+            tests = Some((name, set));
+        }
     }
-    let source = match ext.as_str() {
+    let src = tes_events::open::open(&paths, &opts).map_err(|e| match tes_events::open::input_kind(&paths) {
+        // Not an event input: say the voxel-grid forms too.
+        None => anyhow!("--events {}: expected a .npy / .safetensors voxel sequence, or {}", args.events, tes_events::open::ACCEPTED),
+        Some(_) => e.into(),
+    })?;
+    let s = src.sensor_size();
+    if s != sensor {
+        bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
+    }
+    let gridder = tes_events::VoxelGridder::new(bins, s.height, s.width)?;
+    Ok((Source::Events { src, gridder, sensor: s, outside_grid: 0 }, tests))
+}
+
+/// A voxel-grid sequence: `.npy` [T, 2, B, H, W] or `.safetensors` (`voxel_left`, `voxel_right`).
+fn voxel_source(path: &Path) -> Result<Source> {
+    Ok(match extension(path).as_str() {
         "npy" => {
-            let a = read_npy_f32(&first)?;
+            let a = read_npy_f32(path)?;
             if a.ndim() != 5 || a.shape()[1] != 2 {
-                bail!("{}: shape {:?}, expected [T, 2, B, H, W] (left and right voxel grids)", first.display(), a.shape());
+                bail!("{}: shape {:?}, expected [T, 2, B, H, W] (left and right voxel grids)", path.display(), a.shape());
             }
             let left = a.index_axis(ndarray::Axis(1), 0).to_owned();
             let right = a.index_axis(ndarray::Axis(1), 1).to_owned();
             Source::Voxels { left, right, t_us: None, next: 0 }
         }
-        "safetensors" => {
-            let (left, right, t_us) = read_voxel_safetensors(&first)?;
+        _ => {
+            let (left, right, t_us) = read_voxel_safetensors(path)?;
             if left.ndim() != 4 || left.shape() != right.shape() {
-                bail!("{}: voxel_left {:?} and voxel_right {:?} must both be [T, B, H, W]", first.display(), left.shape(), right.shape());
+                bail!("{}: voxel_left {:?} and voxel_right {:?} must both be [T, B, H, W]", path.display(), left.shape(), right.shape());
             }
             if let Some(t) = &t_us {
                 if t.len() != left.shape()[0] {
-                    bail!("{}: t_us has {} entries for {} frames", first.display(), t.len(), left.shape()[0]);
+                    bail!("{}: t_us has {} entries for {} frames", path.display(), t.len(), left.shape()[0]);
                 }
             }
             Source::Voxels { left, right, t_us, next: 0 }
         }
-        "h5" | "hdf5" => {
-            let opts = tes_events::mvsec::MvsecOptions { window_us: args.window_us, ..Default::default() };
-            events_source(Box::new(tes_events::mvsec::MvsecSequence::open(&first, &mvsec_gt_path(&first), &opts)?))?
-        }
-        "npz" => {
-            let s = tes_events::memory::npz_sensor_size(&first)?.unwrap_or(sensor);
-            events_source(Box::new(tes_events::memory::open_pair_npz(&first, Some(s), args.window_us)?))?
-        }
-        _ => bail!(
-            "--events {}: expected a .npy / .safetensors voxel sequence, a DSEC folder, an MVSEC .hdf5, an .npz, or two .aedat4 (or per-camera .npy / .npz) files",
-            first.display()
-        ),
-    };
-    Ok((source, None))
+    })
 }
 
 /// A `.npy` (format 1.0) of a little-endian f32 array.
@@ -381,7 +365,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             bail!("{} already exists; choose another --dsec-submission or remove it", sub.display());
         }
     }
-    let model = Model::load(&args.package, args.backend, &model_options(args.mode, args.threads, &args.ort_lib))
+    let (backend, ort_lib) = choose_backend(args.backend, args.ort_lib.as_deref())?;
+    let model = Model::load(&args.package, backend, &model_options(args.mode, args.threads, &ort_lib))
         .with_context(|| format!("loading {}", args.package.display()))?;
     let (mut source, tests) = open_source(&args, &model)?;
     let staging = Staging::new(&args.out)?;
@@ -403,29 +388,39 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     let mut stream = model.stream();
     let mut timestamps = String::new();
+    let mut names = std::collections::HashSet::new();
     let mut i = 0usize;
     while let Some(frame) = source.next().with_context(|| format!("reading frame {i}"))? {
         let disp = step(&mut stream, &frame).with_context(|| format!("frame {i}"))?;
         let (h, w) = disp.dim();
-        let values = disp.as_slice().expect("standard layout");
+        let values = disp.as_slice().ok_or_else(|| anyhow!("frame {i}: disparity not in standard layout"))?;
+        // DSEC frames keep the dataset's name (their ground truth's), others their index.
+        let file = frame.name.clone().unwrap_or_else(|| format!("{i:06}"));
         tes_events::png_io::write_u16_png(
-            &staging.dir.join("disparity").join(format!("{i:06}.png")),
+            &staging.dir.join("disparity").join(format!("{file}.png")),
             h,
             w,
             &tes_events::png_io::disparity_to_u16(values),
         )?;
         if args.color {
-            write_color_png(&staging.dir.join("color").join(format!("{i:06}.png")), &disp, max_disp)?;
+            write_color_png(&staging.dir.join("color").join(format!("{file}.png")), &disp, max_disp)?;
         }
         if args.npy {
-            write_npy(&staging.dir.join("npy").join(format!("{i:06}.npy")), &[h, w], values)?;
+            write_npy(&staging.dir.join("npy").join(format!("{file}.npy")), &[h, w], values)?;
         }
         if let (Some(sub), Some((name, _)), Some(fi)) = (submission.as_mut(), &tests, frame.file_index) {
             sub.write(name, fi, values, h, w)?;
         }
-        timestamps.push_str(&match frame.t_us {
-            Some(t) => format!("{i} {t}\n"),
-            None => format!("{i}\n"),
+        // After the submission's own check (which names the sequence): a name twice (a test csv
+        // with a file_index twice) would overwrite a frame.
+        if !names.insert(file.clone()) {
+            bail!("frame {i}: a second frame named {file} (a file index twice in the test csv?)");
+        }
+        // `index [t_end_us [name]]`: the name only where it is not the index (`tes eval` reads it).
+        timestamps.push_str(&match (frame.t_us, &frame.name) {
+            (Some(t), Some(n)) => format!("{i} {t} {n}\n"),
+            (Some(t), None) => format!("{i} {t}\n"),
+            (None, _) => format!("{i}\n"),
         });
         i += 1;
         bar.inc(1);
