@@ -55,3 +55,61 @@ def cargo_example(name: str, package: str = "tes-events") -> Path:
         if m.get("reason") == "compiler-artifact" and m["target"]["name"] == name and m.get("executable"):
             return Path(m["executable"])
     raise AssertionError(f"cargo did not report the {name} executable")
+
+
+# The authors' released DSEC network (docs/official-model.md): its smallest valid size (the
+# encoder's 64x64 pooling at 1/4 resolution), six frames so the refined path runs five times.
+OFFICIAL_SIZE = (256, 256)
+OFFICIAL_FRAMES = 6
+# Seed of the checkpoint the tests write in the authors' layout (not the exporter's default 0,
+# so an export that ignored the checkpoint would show).
+OFFICIAL_SEED = 7
+
+
+def write_official_checkpoint(path: Path, seed: int = OFFICIAL_SEED, layout: str = "theirs") -> dict:
+    """A checkpoint of the dsec-official network with seeded random weights and random BatchNorm
+    statistics, written as their training script writes it (``torch.save`` of a dict whose
+    ``state_dict`` has DataParallel's ``module.`` names, beside an optimizer state); ``layout``
+    ``"bare"``: the state dict alone, names without the prefix. Returns the state dict written."""
+    from tes_export.official import OfficialNet, random_checkpoint_statistics
+
+    torch.manual_seed(seed)
+    net = OfficialNet()
+    random_checkpoint_statistics(net, seed)
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    if layout == "bare":
+        torch.save(state, path)
+    else:
+        opt = torch.optim.Adam(list(net.parameters())[:2], lr=1e-3)
+        torch.save({"epoch": 41, "state_dict": {f"module.{k}": v for k, v in state.items()},
+                    "optimizer": opt.state_dict()}, path)
+    return state
+
+
+@pytest.fixture(scope="session")
+def official_checkpoint(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("official") / "dsec_best.tar"
+    write_official_checkpoint(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def official_tes_export(official_checkpoint, tmp_path_factory) -> Path:
+    """`export --config dsec-official --checkpoint dsec_best.tar --size 256x256 --ops tes` (6 frames)."""
+    from tes_export.export import export_package_dir
+
+    out = tmp_path_factory.mktemp("export") / "official-tes"
+    export_package_dir("dsec-official", out, mode="tes", size=OFFICIAL_SIZE, frames=OFFICIAL_FRAMES,
+                       checkpoint=official_checkpoint)
+    return out
+
+
+@pytest.fixture(scope="session")
+def official_standard_export(official_checkpoint, tmp_path_factory) -> Path:
+    """The same with `--ops standard` (one light golden frame: the tes export's clip is the reference)."""
+    from tes_export.export import export_package_dir
+
+    out = tmp_path_factory.mktemp("export") / "official-standard"
+    export_package_dir("dsec-official", out, mode="standard", size=OFFICIAL_SIZE, frames=1, golden="light",
+                       checkpoint=official_checkpoint)
+    return out

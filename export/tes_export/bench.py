@@ -22,15 +22,14 @@ def _load_net(package: Path):
     import torch
     from safetensors.torch import load_file
 
-    from .config import load_config
-    from .network import TESNet
+    from .export import build_network, load_any_config
 
     manifest = json.loads((package / "manifest.json").read_text())
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = Path(tmp) / "config.json"
         cfg_path.write_text(json.dumps(manifest["config"]))
-        cfg = load_config(cfg_path)
-    net = TESNet(cfg).eval()
+        cfg = load_any_config(cfg_path)
+    net = build_network(cfg).eval()
     weights = load_file(str(package / manifest.get("weights", "weights.safetensors")))
     own = net.state_dict()
     usable = {k: v for k, v in weights.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}

@@ -1,7 +1,8 @@
 """Export one time step of TES to ONNX, with its weights and a golden clip.
 
 ``python -m tes_export export --config mvsec --out DIR [--weights W] [--ops tes|standard]
-[--size HxW] [--frames N]`` writes
+[--size HxW] [--frames N]`` writes (``--config dsec-official --checkpoint FILE`` imports the
+authors' released DSEC checkpoint, docs/official-model.md)
 
 - ``DIR/model.onnx``: the step graph of docs/contract.md (state as explicit inputs/outputs);
 - ``DIR/weights.safetensors``: the graph's initializers (torch state-dict names);
@@ -25,7 +26,7 @@ import onnx
 import torch
 import torch.nn as nn
 
-from . import ops
+from . import official, ops
 from .config import TESConfig, load_config, pad_to_multiple
 from .network import STATE_NAMES, State, TESNet, load_weights
 
@@ -34,15 +35,46 @@ INPUTS = ("voxel_left", "voxel_right") + tuple(f"prev_{s}" for s in STATE_NAMES)
 OUTPUTS = ("disparity",) + tuple(f"next_{s}" for s in STATE_NAMES) + ("flow",)
 
 
+def graph_names(net) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The step graph's inputs and outputs for ``net``'s family (its ``STATE_NAMES``)."""
+    states = net.STATE_NAMES
+    inputs = ("voxel_left", "voxel_right") + tuple(f"prev_{s}" for s in states)
+    outputs = ("disparity",) + tuple(f"next_{s}" for s in states) + ("flow",)
+    return inputs, outputs
+
+
+def build_network(cfg):
+    """The network of a configuration of either family."""
+    if isinstance(cfg, official.OfficialConfig):
+        return official.OfficialNet(cfg)
+    return TESNet(cfg)
+
+
+def load_any_config(name_or_path):
+    """``dsec-official`` (or a JSON file with ``"family": "dsec-official"``), else a TES config."""
+    if str(name_or_path) == official.FAMILY:
+        return official.OfficialConfig()
+    path = Path(name_or_path)
+    if path.suffix == ".json" and path.exists():
+        raw = json.loads(path.read_text())
+        if raw.get("family") == official.FAMILY:
+            return official.load_official_config(raw)
+    return load_config(name_or_path)
+
+
 class StepGraph(nn.Module):
     """The step with the state flattened into named tensors (the ONNX signature)."""
 
-    def __init__(self, net: TESNet):
+    def __init__(self, net):
         super().__init__()
         self.net = net
 
-    def forward(self, voxel_left, voxel_right, feat_left, feat_right, cost, entropy, valid):
-        disp, s, aux = self.net.step(voxel_left, voxel_right, State(feat_left, feat_right, cost, entropy, valid))
+    def forward(self, voxel_left, voxel_right, *state):
+        if isinstance(self.net, TESNet):
+            prev = State(*state)
+        else:
+            prev = self.net.state_from_tuple(state)
+        disp, s, aux = self.net.step(voxel_left, voxel_right, prev)
         return (disp, *s.as_tuple(), aux["flow"])
 
 
@@ -100,7 +132,7 @@ def _normalise(v: torch.Tensor) -> torch.Tensor:
     return out.unsqueeze(0).contiguous()
 
 
-def run_golden(net: TESNet, clip, light: bool = False) -> dict[str, torch.Tensor]:
+def run_golden(net, clip, light: bool = False) -> dict[str, torch.Tensor]:
     """Run the clip through torch, state carried, recording every named tensor per frame.
 
     ``light`` leaves out the cost volumes (5-D tensors with more than one channel), which are
@@ -116,9 +148,9 @@ def run_golden(net: TESNet, clip, light: bool = False) -> dict[str, torch.Tensor
             disp, state, aux = net.step(vl, vr, prev)
         frame = {"voxel_left": vl, "voxel_right": vr}
         if i == 0:  # later frames' prev_* are the previous frame's next_*
-            frame.update({f"prev_{n}": t for n, t in zip(STATE_NAMES, prev.as_tuple())})
+            frame.update({f"prev_{n}": t for n, t in zip(net.STATE_NAMES, prev.as_tuple())})
         frame.update(rec)
-        frame.update({f"next_{n}": t for n, t in zip(STATE_NAMES, state.as_tuple())})
+        frame.update({f"next_{n}": t for n, t in zip(net.STATE_NAMES, state.as_tuple())})
         frame["disparity"] = disp
         frame["flow"] = aux["flow"]
         for name, t in frame.items():
@@ -147,16 +179,17 @@ def torch_export(module: nn.Module, args, path: Path, mode: str, input_names, ou
         return list(tags)
 
 
-def export_onnx(net: TESNet, path: Path, h: int, w: int, mode: str, input_size: tuple[int, int]) -> onnx.ModelProto:
+def export_onnx(net, path: Path, h: int, w: int, mode: str, input_size: tuple[int, int]) -> onnx.ModelProto:
     cfg = net.cfg
-    if not (cfg.feature_warp and cfg.cost_warp and cfg.entropy_fusion):
+    if isinstance(cfg, TESConfig) and not (cfg.feature_warp and cfg.cost_warp and cfg.entropy_fusion):
         raise ValueError("export needs the full temporal model (feature_warp, cost_warp, entropy_fusion)")
     net.eval()
     state = net.initial_state(1, h, w)
     args = (torch.zeros(1, cfg.bins, h, w), torch.zeros(1, cfg.bins, h, w), *state.as_tuple())
+    inputs, outputs = graph_names(net)
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.onnx"
-        tags = torch_export(StepGraph(net), args, raw, mode, INPUTS, OUTPUTS)
+        tags = torch_export(StepGraph(net), args, raw, mode, inputs, outputs)
         model = onnx.load(str(raw))
     _name_tagged_tensors(model, tags)
     _strip_module_prefix(model)
@@ -165,7 +198,7 @@ def export_onnx(net: TESNet, path: Path, h: int, w: int, mode: str, input_size: 
         "tes.input": json.dumps(
             {"height": input_size[0], "width": input_size[1], "padded_height": h, "padded_width": w}
         ),
-        "tes.states": json.dumps([{"input": f"prev_{s}", "output": f"next_{s}"} for s in STATE_NAMES]),
+        "tes.states": json.dumps([{"input": f"prev_{s}", "output": f"next_{s}"} for s in net.STATE_NAMES]),
         "tes.ops": mode,
     }
     del model.metadata_props[:]
@@ -244,29 +277,45 @@ def export_package_dir(
     seed: int = 0,
     golden: str = "full",
     graph_only: bool = False,
+    checkpoint: Path | None = None,
 ) -> None:
     """Write OUT/model.onnx, weights.safetensors and golden.safetensors (``golden`` "none": no
     golden clip). ``graph_only``: model.onnx keeps every initializer's name, type and shape but
     no values; ``tes convert model.onnx --weights weights.safetensors`` fills them (a second
-    sensor size of a shipped model costs a graph, not another copy of the weights)."""
-    cfg = load_config(config)
-    torch.manual_seed(seed)
-    net = TESNet(cfg).eval()
-    if weights is not None:
-        load_weights(net, weights)
-    else:
-        golden_weights(net, seed)
+    sensor size of a shipped model costs a graph, not another copy of the weights).
+    ``checkpoint``: the authors' checkpoint for ``dsec-official``. Everything is checked
+    (config, size, weights or checkpoint) before anything is written."""
+    cfg = load_any_config(config)
+    is_official = isinstance(cfg, official.OfficialConfig)
+    if checkpoint is not None and not is_official:
+        raise ValueError(f"--checkpoint reads the authors' released network: use --config {official.FAMILY} "
+                         "(for this project's networks, --weights)")
+    if weights is not None and is_official:
+        raise ValueError(f"--config {official.FAMILY} takes its weights with --checkpoint")
     if size is None:
         h, w = cfg.padded_size
         input_size = (cfg.input_height, cfg.input_width)
     else:
         h, w = size
         input_size = size
-        if h != pad_to_multiple(h) or w != pad_to_multiple(w):
+        if is_official:
+            official.check_size(h, w)
+        elif h != pad_to_multiple(h) or w != pad_to_multiple(w):
             raise ValueError(f"--size {h}x{w}: height and width must be multiples of 12")
-    net.check_voxel(torch.zeros(1, cfg.bins, h, w), "left")
     if frames < 1:
         raise ValueError("--frames must be at least 1")
+    torch.manual_seed(seed)
+    net = build_network(cfg).eval()
+    if is_official:
+        if checkpoint is not None:
+            official.load_checkpoint(net, checkpoint)
+        else:
+            official.random_checkpoint_statistics(net, seed)
+    elif weights is not None:
+        load_weights(net, weights)
+    else:
+        golden_weights(net, seed)
+    net.check_voxel(torch.zeros(1, cfg.bins, h, w), "left")
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -307,11 +356,14 @@ def main(argv=None) -> int:
         prog="python -m tes_export export",
         description="Export one TES time step to ONNX with weights and a golden clip.",
     )
-    ap.add_argument("--config", required=True, help="mvsec, dsec, or a config JSON file")
+    ap.add_argument("--config", required=True, help="mvsec, dsec, dsec-official, or a config JSON file")
     ap.add_argument("--weights", type=Path, help="safetensors weights (default: deterministic random)")
+    ap.add_argument("--checkpoint", type=Path,
+                    help="dsec-official: the authors' torch checkpoint (checkpoints/dsec_best.tar)")
     ap.add_argument("--ops", choices=("tes", "standard"), default="tes",
                     help="tes: custom tes-domain nodes; standard: lowered to standard ONNX ops")
-    ap.add_argument("--size", help="padded HxW, multiples of 12 (default: the config's padded size)")
+    ap.add_argument("--size", help="padded HxW: multiples of 12 (dsec-official: of 16, at least 256; "
+                    "default: the config's padded size)")
     ap.add_argument("--frames", type=int, default=8, help="golden clip length (default 8)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--golden", choices=("full", "light", "none"), default="full",
@@ -323,8 +375,8 @@ def main(argv=None) -> int:
     try:
         size = parse_size(args.size) if args.size else None
         export_package_dir(args.config, args.out, args.weights, args.ops, size, args.frames, args.seed, args.golden,
-                           args.graph_only)
-    except (ValueError, FileNotFoundError) as e:
+                           args.graph_only, checkpoint=args.checkpoint)
+    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}/model.onnx, weights.safetensors, golden.safetensors")

@@ -255,6 +255,8 @@ STATE_NAMES = ("feat_left", "feat_right", "cost", "entropy", "valid")
 
 
 class TESNet(nn.Module):
+    STATE_NAMES = STATE_NAMES
+
     def __init__(self, cfg: TESConfig):
         super().__init__()
         cfg.validate()

@@ -2,7 +2,7 @@
 //! against them or against each other: per-tensor maximum errors and the first divergence.
 
 use crate::error::{Result, RuntimeError};
-use crate::model::{Model, NAMED_INTERMEDIATES};
+use crate::model::{Model, NAMED_INTERMEDIATES, OFFICIAL_NAMED_INTERMEDIATES};
 use ndarray::{ArrayD, IxDyn};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -77,8 +77,16 @@ pub fn run_clip(model: &Model, clip: &GoldenClip) -> Result<Vec<Frame>> {
 
 /// The order tensors are produced in one step (for "first divergence").
 pub fn dataflow_order() -> Vec<&'static str> {
+    // Graph inputs of either family (a family without a state simply lacks it).
     let mut v = vec!["voxel_left", "voxel_right", "prev_feat_left", "prev_feat_right", "prev_cost", "prev_entropy", "prev_valid"];
     v.extend(NAMED_INTERMEDIATES.iter().copied());
+    // The other family's names, each after the last name before it that both share.
+    for (i, n) in OFFICIAL_NAMED_INTERMEDIATES.iter().enumerate() {
+        if !v.contains(n) {
+            let after = OFFICIAL_NAMED_INTERMEDIATES[..i].iter().rev().find_map(|p| v.iter().position(|x| x == p));
+            v.insert(after.map_or(0, |p| p + 1), n);
+        }
+    }
     v.extend(["next_valid"]);
     v
 }

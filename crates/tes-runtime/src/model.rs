@@ -115,6 +115,41 @@ pub const NAMED_INTERMEDIATES: &[&str] = &[
     "disparity",
 ];
 
+/// The named intermediates of the `dsec-official` family (the authors' released DSEC network,
+/// docs/official-model.md), in data-flow order.
+pub const OFFICIAL_NAMED_INTERMEDIATES: &[&str] = &[
+    "feat_left",
+    "feat_right",
+    "flow",
+    "warped_feat_left",
+    "warped_feat_right",
+    "next_feat_left",
+    "next_feat_right",
+    "cost_init",
+    "logits_init",
+    "disparity_init",
+    "warped_cost",
+    "refined_cost",
+    "logits_final",
+    "disparity_refined",
+    "next_cost",
+    "disparity",
+];
+
+/// The network family of a package's `config` (`tes.config`): its `family` key, `"tes"` when
+/// absent (this project's own network).
+pub fn family(config: &serde_json::Value) -> &str {
+    config.get("family").and_then(|f| f.as_str()).unwrap_or("tes")
+}
+
+/// The named intermediates a graph of `config`'s family carries (docs/contract.md).
+pub fn named_intermediates(config: &serde_json::Value) -> &'static [&'static str] {
+    match family(config) {
+        "dsec-official" => OFFICIAL_NAMED_INTERMEDIATES,
+        _ => NAMED_INTERMEDIATES,
+    }
+}
+
 /// The custom operators the split mode runs itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum CustomOp {
@@ -277,7 +312,7 @@ impl Model {
             Backend::Tract => None,
         }
         .map(|env| (env, intra));
-        let wanted: Vec<String> = NAMED_INTERMEDIATES.iter().map(|s| s.to_string()).collect();
+        let wanted: Vec<String> = named_intermediates(&m.config).iter().map(|s| s.to_string()).collect();
         let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(tes_model::PackageError::from)?;
