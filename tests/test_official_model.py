@@ -216,15 +216,18 @@ def test_valid_sizes():
 
 
 def test_first_frame_is_pred2_later_frames_pred3(official_tes_export):
+    from tes_export.network import regress_disparity
+
     golden = load_file(str(official_tes_export / "golden.safetensors"))
-    assert torch.equal(golden["f000/disparity"], golden["f000/disparity_init"])
-    assert torch.equal(golden["f000/next_cost"], golden["f000/cost_init"])
+    pred = lambda f, name: regress_disparity(golden[f"{f}/{name}"], 192)  # noqa: E731
+    assert torch.equal(golden["f000/disparity"], pred("f000", "logits_init"))  # pred2
+    assert torch.equal(golden["f000/next_cost"], golden["f000/cost_init"])  # out2
     for i in range(1, 6):
         f = f"f{i:03d}"
-        assert torch.equal(golden[f"{f}/disparity"], golden[f"{f}/disparity_refined"]), f
-        assert torch.equal(golden[f"{f}/next_cost"], golden[f"{f}/refined_cost"]), f
+        assert torch.equal(golden[f"{f}/disparity"], pred(f, "logits_final")), f  # pred3
+        assert torch.equal(golden[f"{f}/next_cost"], golden[f"{f}/refined_cost"]), f  # out3
         # ... and the two differ, so the rule is visible.
-        assert (golden[f"{f}/disparity_init"] - golden[f"{f}/disparity_refined"]).abs().max() > 1e-2, f
+        assert (pred(f, "logits_init") - golden[f"{f}/disparity"]).abs().max() > 1e-2, f
     # The warped previous cost is real from frame 1 on.
     assert not golden["f000/warped_cost"].any() and golden["f001/warped_cost"].abs().max() > 1e-2
     assert OFFICIAL_SEED != 0

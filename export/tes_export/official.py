@@ -330,23 +330,23 @@ class OfficialNet(nn.Module):
         out1 = out1 + cost0
         out2, _, _ = self.dres3(out1, pre1, post1)
         out2 = tag(out2 + cost0, "cost_init")  # their cost2_, the first-frame state
-        logits_init = tag(self.classif2(out2) + self.classif1(out1), "logits_init")
-        disp_init = tag(regress_disparity(logits_init, self.cfg.max_disp), "disparity_init")  # pred2
+        logits_init = tag(self.classif2(out2) + self.classif1(out1), "logits_init")  # pred2's
 
         # Their two-step cost warp of the previous final cost: CostVolumeWarp (Eq. 2-3).
         warped_cost = ops.cost_volume_warp(state.cost, sf, "warped_cost")
         squeezed = self.cost_squeeze_block(torch.cat([warped_cost, out2], dim=1))
         out3, _, _ = self.dres4(squeezed)
         out3 = tag(out3, "refined_cost")
-        logits_final = tag(self.classif3(out3), "logits_final")
-        disp_refined = tag(regress_disparity(logits_final, self.cfg.max_disp), "disparity_refined")  # pred3
+        logits_final = tag(self.classif3(out3), "logits_final")  # pred3's
 
-        # First frame (prev_valid = 0): pred2 and out2, as their loop does without a previous cost.
-        v = state.valid
-        disparity = tag(disp_refined * v.view(n, 1, 1) + disp_init * (1 - v.view(n, 1, 1)), "disparity")
-        v5 = v.view(n, 1, 1, 1, 1)
+        # First frame (prev_valid = 0): pred2 and out2, as their loop does without a previous
+        # cost; later frames pred3 and out3. Selecting the logits before the regression is exact
+        # (v in {0, 1}) and regresses once: the full-resolution soft-argmin is ~8 % of a frame.
+        v5 = state.valid.view(n, 1, 1, 1, 1)
+        logits = logits_final * v5 + logits_init * (1 - v5)
+        disparity = tag(regress_disparity(logits, self.cfg.max_disp), "disparity")
         next_cost = tag(out3 * v5 + out2 * (1 - v5), "next_cost")
-        new_state = OfficialState(fused_l, fused_r, next_cost, torch.ones_like(v))
+        new_state = OfficialState(fused_l, fused_r, next_cost, torch.ones_like(state.valid))
         return disparity, new_state, {"flow": sf}
 
     def forward(self, voxel_left, voxel_right, state: OfficialState | None = None):

@@ -127,11 +127,9 @@ pub const OFFICIAL_NAMED_INTERMEDIATES: &[&str] = &[
     "next_feat_right",
     "cost_init",
     "logits_init",
-    "disparity_init",
     "warped_cost",
     "refined_cost",
     "logits_final",
-    "disparity_refined",
     "next_cost",
     "disparity",
 ];
