@@ -61,6 +61,18 @@ def cargo_example(name: str, package: str = "tes-events") -> Path:
 # encoder's 64x64 pooling at 1/4 resolution), six frames so the refined path runs five times.
 OFFICIAL_SIZE = (256, 256)
 OFFICIAL_FRAMES = 6
+# The runtime tests take 64 disparities (16 levels) instead of their 192 (48): the weights are
+# the same (no layer depends on the number of levels), a frame costs half, and six frames
+# through six runtimes stay within a few minutes on 2 cores. docs/official-model.md has the
+# same check at 192 disparities.
+OFFICIAL_TEST_MAX_DISP = 64
+
+
+def official_test_config(directory: Path) -> Path:
+    path = directory / "dsec-official-d64.json"
+    path.write_text(json.dumps({"name": "dsec-official-d64", "family": "dsec-official",
+                                "max_disp": OFFICIAL_TEST_MAX_DISP}))
+    return path
 # Seed of the checkpoint the tests write in the authors' layout (not the exporter's default 0,
 # so an export that ignored the checkpoint would show).
 OFFICIAL_SEED = 7
@@ -95,12 +107,13 @@ def official_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def official_tes_export(official_checkpoint, tmp_path_factory) -> Path:
-    """`export --config dsec-official --checkpoint dsec_best.tar --size 256x256 --ops tes` (6 frames)."""
+    """`export --config dsec-official-d64.json --checkpoint dsec_best.tar --size 256x256 --ops tes`
+    (6 frames; the config is dsec-official with 64 disparities)."""
     from tes_export.export import export_package_dir
 
     out = tmp_path_factory.mktemp("export") / "official-tes"
-    export_package_dir("dsec-official", out, mode="tes", size=OFFICIAL_SIZE, frames=OFFICIAL_FRAMES,
-                       checkpoint=official_checkpoint)
+    export_package_dir(official_test_config(out.parent), out, mode="tes", size=OFFICIAL_SIZE,
+                       frames=OFFICIAL_FRAMES, checkpoint=official_checkpoint)
     return out
 
 
@@ -110,6 +123,6 @@ def official_standard_export(official_checkpoint, tmp_path_factory) -> Path:
     from tes_export.export import export_package_dir
 
     out = tmp_path_factory.mktemp("export") / "official-standard"
-    export_package_dir("dsec-official", out, mode="standard", size=OFFICIAL_SIZE, frames=1, golden="light",
-                       checkpoint=official_checkpoint)
+    export_package_dir(official_test_config(out.parent), out, mode="standard", size=OFFICIAL_SIZE, frames=1,
+                       golden="light", checkpoint=official_checkpoint)
     return out

@@ -1,5 +1,5 @@
 """The authors' DSEC network, imported from a checkpoint in their layout, at its smallest valid
-size (256 x 256) through torch, onnxruntime-Python (`--ops standard`), and ort and tract, split
+size (256 x 256, 64 disparities: conftest.OFFICIAL_TEST_MAX_DISP) through torch, onnxruntime-Python (`--ops standard`), and ort and tract, split
 and fused (`tes conformance`): every named tensor and the disparity agree over six frames with
 state carried, the first frame giving their pred2 and every later frame pred3.
 
@@ -16,14 +16,13 @@ import onnxruntime as ort
 import pytest
 from safetensors.numpy import load_file
 
-from conftest import OFFICIAL_FRAMES
-from runtime_helpers import convert, golden_voxels, read_npy_frames, tes, write_voxel_safetensors
+from conftest import OFFICIAL_FRAMES, OFFICIAL_TEST_MAX_DISP
+from runtime_helpers import convert, tes
 
 NAMED = ["feat_left", "feat_right", "flow", "warped_feat_left", "warped_feat_right", "next_feat_left",
          "next_feat_right", "cost_init", "logits_init", "warped_cost", "refined_cost", "logits_final",
          "next_cost", "disparity"]
 RUNS = ["ort-split", "ort-fused", "tract-split", "tract-fused"]
-# 192 disparity levels: the soft-argmin sums four times the MVSEC family's levels, the same bound.
 DISP_TOL = 1e-4
 
 
@@ -35,10 +34,12 @@ def pkg(official_tes_export, tmp_path_factory):
 def test_package_records_family_and_representation(pkg):
     manifest = json.loads((pkg / "manifest.json").read_text())
     cfg = manifest["config"]
-    assert (cfg["family"], cfg["representation"], cfg["bins"], cfg["max_disp"]) == ("dsec-official", "dsec-official", 15, 192)
+    assert (cfg["family"], cfg["representation"], cfg["bins"]) == ("dsec-official", "dsec-official", 15)
+    assert cfg["max_disp"] == OFFICIAL_TEST_MAX_DISP
     assert [s["input"] for s in manifest["states"]] == ["prev_feat_left", "prev_feat_right", "prev_cost", "prev_valid"]
     shapes = {s["input"]: s["shape"] for s in manifest["states"]}
-    assert shapes["prev_cost"] == [1, 32, 48, 64, 64] and shapes["prev_feat_left"] == [1, 32, 64, 64]
+    assert shapes["prev_cost"] == [1, 32, OFFICIAL_TEST_MAX_DISP // 4, 64, 64]
+    assert shapes["prev_feat_left"] == [1, 32, 64, 64]
     custom = [s["op_type"] for s in manifest["plan"] if s["kind"] == "custom"]
     assert sorted(custom) == ["CostVolumeWarp", "SpatialWarp", "SpatialWarp"]
 
@@ -85,7 +86,7 @@ def ort_python_clip(export_dir, golden):
     return frames, result
 
 
-def test_torch_onnxruntime_python_and_rust_pairwise(pkg, official_standard_export, tmp_path):
+def test_torch_and_onnxruntime_python(pkg, official_standard_export):
     golden = load_file(str(pkg / "golden.safetensors"))
     # The standard export is the same checkpoint: torch gives the same first frame.
     first = load_file(str(official_standard_export / "golden.safetensors"))
@@ -98,26 +99,13 @@ def test_torch_onnxruntime_python_and_rust_pairwise(pkg, official_standard_expor
             err = float(np.max(np.abs(env[n] - want)))
             tol = DISP_TOL if n == "disparity" else 1e-4 + 1e-4 * float(np.max(np.abs(want)))
             assert err <= tol, f"onnxruntime-python {f}/{n}: {err}"
-    disp = {"torch": np.stack([golden[f"{f}/disparity"][0] for f in frames]),
-            "onnxruntime-python": np.stack([env["disparity"][0] for env in py])}
-    left, right = golden_voxels(golden)
-    voxels = write_voxel_safetensors(tmp_path / "clip.safetensors", left, right)
-    for run in ("ort-split", "tract-split"):
-        backend, mode = run.split("-")
-        out = tmp_path / run
-        tes("run", pkg, "--events", voxels, "--out", out, "--backend", backend, "--mode", mode, "--npy", check=True)
-        disp[run] = read_npy_frames(out)
-    names = list(disp)
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            err = float(np.max(np.abs(disp[a] - disp[b])))
-            assert err <= DISP_TOL, f"{a} vs {b}: {err} px"
-    # First frame pred2, later frames pred3, in every runtime.
+    # First frame pred2, later frames pred3 (the Rust runtimes match the same golden
+    # disparity in test_every_backend_and_mode_matches_torch).
     pred2, pred3 = torch_heads(golden, frames)
-    for name, d in disp.items():
-        assert np.abs(d[0] - pred2[0]).max() <= DISP_TOL, name
-        assert np.abs(d[1:] - pred3[1:]).max() <= DISP_TOL, name
-        assert np.abs(d[1:] - pred2[1:]).max() > 1e-2, name
+    disp = np.stack([env["disparity"][0] for env in py])
+    assert np.abs(disp[0] - pred2[0]).max() <= DISP_TOL
+    assert np.abs(disp[1:] - pred3[1:]).max() <= DISP_TOL
+    assert np.abs(disp[1:] - pred2[1:]).max() > 1e-2
 
 
 def torch_heads(golden, frames):
@@ -127,6 +115,6 @@ def torch_heads(golden, frames):
     from tes_export.network import regress_disparity
 
     def regress(name):
-        return np.stack([regress_disparity(torch.from_numpy(golden[f"{f}/{name}"]), 192)[0].numpy() for f in frames])
+        return np.stack([regress_disparity(torch.from_numpy(golden[f"{f}/{name}"]), OFFICIAL_TEST_MAX_DISP)[0].numpy() for f in frames])
 
     return regress("logits_init"), regress("logits_final")

@@ -219,7 +219,9 @@ def test_first_frame_is_pred2_later_frames_pred3(official_tes_export):
     from tes_export.network import regress_disparity
 
     golden = load_file(str(official_tes_export / "golden.safetensors"))
-    pred = lambda f, name: regress_disparity(golden[f"{f}/{name}"], 192)  # noqa: E731
+    from conftest import OFFICIAL_TEST_MAX_DISP
+
+    pred = lambda f, name: regress_disparity(golden[f"{f}/{name}"], OFFICIAL_TEST_MAX_DISP)  # noqa: E731
     assert torch.equal(golden["f000/disparity"], pred("f000", "logits_init"))  # pred2
     assert torch.equal(golden["f000/next_cost"], golden["f000/cost_init"])  # out2
     for i in range(1, 6):
