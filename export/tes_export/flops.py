@@ -18,12 +18,10 @@ import json
 import torch
 import torch.nn as nn
 
-from .config import load_config
-from .network import TESNet
-
-
 def count(cfg, height: int | None = None, width: int | None = None) -> dict:
-    net = TESNet(cfg).eval()
+    from .export import build_network
+
+    net = build_network(cfg).eval()
     h, w = (height, width) if height else cfg.padded_size
     macs = {"literal": 0, "thop": 0}
 
@@ -66,11 +64,13 @@ def count(cfg, height: int | None = None, width: int | None = None) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m tes_export flops", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="mvsec")
+    ap.add_argument("--config", default="mvsec", help="mvsec, dsec, dsec-official, or a config JSON file")
     ap.add_argument("--size", help="HxW (default: the config's padded size)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    cfg = load_config(args.config)
+    from .export import load_any_config
+
+    cfg = load_any_config(args.config)
     h = w = None
     if args.size:
         h, w = (int(v) for v in args.size.lower().split("x"))
