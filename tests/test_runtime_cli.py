@@ -151,9 +151,11 @@ def test_run_refuses_existing_out_other_version_and_missing_ort(pkg, clip, tmp_p
     r = tes("run", other, "--events", src, "--out", tmp_path / "o2")
     assert r.returncode != 0 and "format version 2" in r.stderr, r.stderr
     r = tes("run", pkg, "--events", src, "--out", tmp_path / "o3", env_drop=("ORT_DYLIB_PATH",))
-    # tes() always sets ORT_DYLIB_PATH; dropped here, the binary must explain how to provide it.
-    assert r.returncode != 0 and "ORT_DYLIB_PATH" in r.stderr and "onnxruntime==1.31.1" in r.stderr, r.stderr
-    assert not any((tmp_path / d).exists() for d in ("o2", "o3")) and no_partial(tmp_path)
+    # tes() always sets ORT_DYLIB_PATH; dropped here, tes finds the library itself (the repository's
+    # .venv or python3's onnxruntime wheel) and says where; with none to find it runs on tract or
+    # says how to get one (tests/test_deploy.py).
+    assert r.returncode == 0 and "ONNX Runtime: " in r.stderr and "(ort split" in r.stderr, r.stderr
+    assert not (tmp_path / "o2").exists() and no_partial(tmp_path)
 
 
 def test_bench_reports_every_step_and_memory(pkg):
