@@ -43,6 +43,10 @@ fn default_sigpipe() {
 }
 
 fn main() -> std::process::ExitCode {
+    // First, before any thread exists: SIGINT / SIGTERM then remove unfinished outputs.
+    if let Err(e) = tes_staging::install_interrupt_cleanup() {
+        eprintln!("warning: {e}");
+    }
     default_sigpipe();
     let cli = Cli::parse();
     let result: anyhow::Result<()> = match cli.command {

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{format_err, h5_err, io_err, Camera, EventsError, Result};
 use crate::events::{
-    check_time_order, plan_continuous, plan_windows, DropCounts, Events, Schedule, SensorSize, StereoWindow,
+    check_sensor_size, check_time_order, check_window_us, window_start, plan_continuous, plan_windows, DropCounts, Events, Schedule, SensorSize, StereoWindow,
     WindowSource, WindowSpec,
 };
 use crate::png_io::read_disparity_png;
@@ -93,10 +93,57 @@ pub fn rectify_map_size(path: &Path) -> Result<SensorSize> {
     let f = hdf5::File::open(path).map_err(h5_err(path))?;
     let ds = dataset(&f, path, "rectify_map")?;
     match ds.shape().as_slice() {
-        [h, w, 2] if *h > 0 && *w > 0 => Ok(SensorSize { height: *h, width: *w }),
+        [h, w, 2] if *h > 0 && *w > 0 => {
+            let s = SensorSize { height: *h, width: *w };
+            check_sensor_size(s, &format!("{}: rectify_map", path.display()))?;
+            check_storage(&ds, path, "rectify_map")?;
+            Ok(s)
+        }
         s => Err(format_err(path, format!("rectify_map has shape {s:?}, expected [H, W, 2]"))),
     }
 }
+
+/// Refuses a dataset whose declared elements are not in the file (a 1.4 KB file may declare
+/// terabytes: HDF5 would hand back fill values, or the reader would allocate them): a
+/// contiguous dataset must store every byte, a chunked one every chunk. Returns the element count.
+pub(crate) fn check_storage(ds: &hdf5::Dataset, path: &Path, name: &str) -> Result<u64> {
+    let shape = ds.shape();
+    let n = shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d as u64));
+    let elem = ds.dtype().map(|t| t.size() as u64).unwrap_or(1);
+    let Some(bytes) = n.and_then(|n| n.checked_mul(elem)) else {
+        return Err(format_err(path, format!("`{name}` declares shape {shape:?}, which overflows")));
+    };
+    let n = n.unwrap_or(0);
+    match ds.chunk() {
+        None => {
+            let stored = ds.storage_size();
+            if stored < bytes {
+                return Err(format_err(
+                    path,
+                    format!("`{name}` declares shape {shape:?} ({bytes} bytes), the file stores {stored} bytes of it"),
+                ));
+            }
+        }
+        Some(chunk) => {
+            let needed = shape
+                .iter()
+                .zip(&chunk)
+                .try_fold(1u64, |a, (&d, &c)| a.checked_mul((d as u64).div_ceil(c.max(1) as u64)))
+                .unwrap_or(u64::MAX);
+            let have = ds.num_chunks().unwrap_or(0) as u64;
+            if have < needed {
+                return Err(format_err(
+                    path,
+                    format!("`{name}` declares shape {shape:?} in {needed} chunks, the file holds {have}"),
+                ));
+            }
+        }
+    }
+    Ok(n)
+}
+
+/// The most events one window may hold (1 GiB of columns): more is a corrupt index.
+pub const MAX_WINDOW_EVENTS: u64 = 1 << 26;
 
 /// The sensor size of a sequence folder: its left `rectify_map.h5` (DSEC: 480 x 640).
 pub fn sequence_sensor_size(root: &Path) -> Result<SensorSize> {
@@ -116,7 +163,9 @@ pub struct DsecCamera {
     y: hdf5::Dataset,
     t: hdf5::Dataset,
     p: hdf5::Dataset,
-    ms_to_idx: Vec<u64>,
+    /// `ms_to_idx[m]`: the first event at or after `m` ms; read two entries per window.
+    ms_to_idx: hdf5::Dataset,
+    ms_len: u64,
     t_offset: i64,
     n: u64,
     sensor: SensorSize,
@@ -130,7 +179,7 @@ fn dataset(file: &hdf5::File, path: &Path, name: &str) -> Result<hdf5::Dataset> 
 
 fn one_dim_len(ds: &hdf5::Dataset, path: &Path, name: &str) -> Result<u64> {
     match ds.shape().as_slice() {
-        [n] => Ok(*n as u64),
+        [_] => check_storage(ds, path, name),
         s => Err(format_err(path, format!("`{name}` has shape {s:?}, expected one dimension"))),
     }
 }
@@ -157,12 +206,15 @@ impl DsecCamera {
             });
         }
         let n = lens[0];
-        let ms_to_idx: Vec<u64> = dataset(&file, &path, "ms_to_idx")?.read_raw::<u64>().map_err(h5_err(&path))?;
-        if ms_to_idx.windows(2).any(|w| w[1] < w[0]) || ms_to_idx.iter().any(|&i| i > n) {
-            return Err(format_err(&path, "ms_to_idx is not a non-decreasing index into the events"));
-        }
+        check_sensor_size(sensor, "the sensor")?;
+        let ms_to_idx = dataset(&file, &path, "ms_to_idx")?;
+        let ms_len = one_dim_len(&ms_to_idx, &path, "ms_to_idx")?;
         let t_offset = {
             let ds = dataset(&file, &path, "t_offset")?;
+            if ds.shape().iter().try_fold(1usize, |a, &d| a.checked_mul(d)) != Some(1) {
+                return Err(format_err(&path, format!("t_offset has shape {:?}, must hold one value", ds.shape())));
+            }
+            check_storage(&ds, &path, "t_offset")?;
             let v = ds.read_raw::<i64>().map_err(h5_err(&path))?;
             match v.as_slice() {
                 [o] => *o,
@@ -181,10 +233,14 @@ impl DsecCamera {
                         format!("rectify_map has shape {shape:?}, expected [{}, {}, 2]", sensor.height, sensor.width),
                     ));
                 }
+                check_storage(&ds, rp, "rectify_map")?;
                 Some(ds.read_raw::<f32>().map_err(h5_err(rp))?)
             }
         };
-        Ok(DsecCamera { camera, path, x, y, t, p, ms_to_idx, t_offset, n, sensor, rectify_map })
+        let cam = DsecCamera { camera, path, x, y, t, p, ms_to_idx, ms_len, t_offset, n, sensor, rectify_map };
+        // Both ends of the clock must survive `+ t_offset`.
+        cam.time_range()?;
+        Ok(cam)
     }
 
     pub fn len(&self) -> u64 {
@@ -206,7 +262,23 @@ impl DsecCamera {
         }
         let first = self.read_t(0, 1)?[0];
         let last = self.read_t(self.n - 1, self.n)?[0];
-        Ok(Some((first + self.t_offset, last + self.t_offset)))
+        match (first.checked_add(self.t_offset), last.checked_add(self.t_offset)) {
+            (Some(a), Some(b)) => Ok(Some((a, b))),
+            _ => Err(format_err(&self.path, format!("events/t + t_offset ({}) leaves the i64 microsecond clock", self.t_offset))),
+        }
+    }
+
+    /// `ms_to_idx[m]`, or the event count past its end; an index beyond the events is an error.
+    fn ms_index(&self, m: u64) -> Result<u64> {
+        if m >= self.ms_len {
+            return Ok(self.n);
+        }
+        let v = self.ms_to_idx.read_slice_1d::<u64, _>(m as usize..m as usize + 1).map_err(h5_err(&self.path))?;
+        match v.first() {
+            Some(&i) if i <= self.n => Ok(i),
+            Some(&i) => Err(format_err(&self.path, format!("ms_to_idx[{m}] = {i}, beyond the {} events", self.n))),
+            None => Err(format_err(&self.path, format!("ms_to_idx[{m}] could not be read"))),
+        }
     }
 
     fn read_t(&self, a: u64, b: u64) -> Result<Vec<i64>> {
@@ -216,17 +288,28 @@ impl DsecCamera {
     /// Events with `t + t_offset` in `[t0, t1)`, rectified when the camera has a map; raw
     /// coordinates outside the sensor are dropped and counted in `dropped`.
     pub fn read_window(&self, t0: i64, t1: i64, dropped: &mut u64) -> Result<Events> {
-        let (r0, r1) = (t0 - self.t_offset, t1 - self.t_offset);
+        let (Some(r0), Some(r1)) = (t0.checked_sub(self.t_offset), t1.checked_sub(self.t_offset)) else {
+            return Ok(Events::default()); // a window the file's clock cannot reach
+        };
         if r1 <= 0 || self.n == 0 || t1 <= t0 {
             return Ok(Events::default());
         }
         // ms_to_idx[m] is the first event with t >= m ms; bound the read by whole milliseconds.
-        let lo_ms = r0.max(0).div_euclid(1000) as usize;
-        let hi_ms = ((r1 + 999).div_euclid(1000)) as usize;
-        let lo = self.ms_to_idx.get(lo_ms).copied().unwrap_or(self.n);
-        let hi = self.ms_to_idx.get(hi_ms).copied().unwrap_or(self.n);
+        let lo_ms = r0.max(0).div_euclid(1000) as u64;
+        let hi_ms = (r1 / 1000 + (r1 % 1000 != 0) as i64) as u64;
+        let lo = self.ms_index(lo_ms)?;
+        let hi = self.ms_index(hi_ms)?;
         if hi <= lo {
             return Ok(Events::default());
+        }
+        if hi - lo > MAX_WINDOW_EVENTS {
+            return Err(format_err(
+                &self.path,
+                format!(
+                    "ms_to_idx puts {} events in the window [{t0}, {t1}) us (limit {MAX_WINDOW_EVENTS}): corrupt index or window",
+                    hi - lo
+                ),
+            ));
         }
         let t = self.read_t(lo, hi)?;
         check_time_order(&t, self.camera, lo)?;
@@ -311,9 +394,7 @@ pub struct DsecSequence {
 
 impl DsecSequence {
     pub fn open(root: &Path, opts: &DsecOptions) -> Result<Self> {
-        if opts.window_us <= 0 {
-            return Err(EventsError::InvalidArgument("window length must be > 0".into()));
-        }
+        check_window_us(opts.window_us)?;
         let cam = |c: Camera| -> Result<DsecCamera> {
             let dir = root.join("events").join(c.to_string());
             let ev = dir.join("events.h5");
@@ -389,7 +470,7 @@ impl WindowSource for DsecSequence {
 
     fn next_window(&mut self) -> Result<Option<StereoWindow>> {
         let Some(spec) = self.plan.get(self.next).copied() else { return Ok(None) };
-        let (t0, t1) = (spec.t_end_us - self.window_us, spec.t_end_us);
+        let (t0, t1) = (window_start(spec.t_end_us, self.window_us)?, spec.t_end_us);
         let left = self.left.read_window(t0, t1, &mut self.drops.outside_sensor)?;
         let right = self.right.read_window(t0, t1, &mut self.drops.outside_sensor)?;
         let name = match (spec.gt_index, spec.file_index) {

@@ -49,6 +49,8 @@ pub enum EventsError {
     InvalidArgument(String),
     #[error("submission check failed: {0}")]
     Submission(String),
+    #[error(transparent)]
+    Staging(#[from] tes_staging::StagingError),
 }
 
 pub type Result<T> = std::result::Result<T, EventsError>;

@@ -2,6 +2,53 @@
 
 use crate::error::{Camera, EventsError, Result};
 
+/// The most windows one input may plan: 1,000,000 windows of 50 ms are 13.9 hours of
+/// recording. A larger plan is nearly always a wrong clock (two events 1e13 us apart) or a
+/// wrong window length, and would write PNGs until the disk fills.
+pub const MAX_WINDOWS: usize = 1_000_000;
+/// Shortest window accepted (1 ms): shorter windows hold too few events for a voxel grid.
+pub const MIN_WINDOW_US: i64 = 1_000;
+/// Longest window accepted (10 s).
+pub const MAX_WINDOW_US: i64 = 10_000_000;
+/// Largest sensor side accepted (pixels); event cameras are at most 1280 x 720 today.
+pub const MAX_SENSOR_SIDE: usize = 16_384;
+
+/// Refuses a window length outside [`MIN_WINDOW_US`]..=[`MAX_WINDOW_US`].
+pub fn check_window_us(window_us: i64) -> Result<()> {
+    if !(MIN_WINDOW_US..=MAX_WINDOW_US).contains(&window_us) {
+        return Err(EventsError::InvalidArgument(format!(
+            "window length {window_us} us is outside {MIN_WINDOW_US}..={MAX_WINDOW_US} us"
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses a sensor size with a zero side or a side above [`MAX_SENSOR_SIDE`].
+pub fn check_sensor_size(s: SensorSize, what: &str) -> Result<()> {
+    let ok = |v: usize| (1..=MAX_SENSOR_SIDE).contains(&v);
+    if !(ok(s.height) && ok(s.width)) {
+        return Err(EventsError::InvalidArgument(format!(
+            "{what} is {}x{}; each side must be 1..={MAX_SENSOR_SIDE} pixels",
+            s.height, s.width
+        )));
+    }
+    Ok(())
+}
+
+pub(crate) fn too_many_windows(n: u128, period_us: i64, t0: i64, t1: i64) -> EventsError {
+    EventsError::InvalidArgument(format!(
+        "the events span [{t0}, {t1}] us: {n} windows of {period_us} us, more than the limit of {MAX_WINDOWS} \
+         (a timestamp far from the others, or a too short window)"
+    ))
+}
+
+/// `t_end - window_us`, the start of a window, or an error when it leaves the i64 clock.
+pub(crate) fn window_start(t_end: i64, window_us: i64) -> Result<i64> {
+    t_end.checked_sub(window_us).ok_or_else(|| {
+        EventsError::InvalidArgument(format!("a window ending at {t_end} us starts before the clock's range"))
+    })
+}
+
 /// Sensor size in pixels (of the rectified frame where the reader rectifies).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SensorSize {
@@ -211,6 +258,12 @@ pub fn plan_windows(targets: &[(i64, Option<usize>, Option<u32>)], schedule: Sch
     let mut plan = Vec::new();
     match schedule {
         Schedule::Targets => {
+            if targets.len() > MAX_WINDOWS {
+                return Err(EventsError::InvalidArgument(format!(
+                    "{} target times, more than the limit of {MAX_WINDOWS} windows",
+                    targets.len()
+                )));
+            }
             for &(t, g, f) in targets {
                 plan.push(WindowSpec { t_end_us: t, gt_index: g, file_index: f });
             }
@@ -224,13 +277,17 @@ pub fn plan_windows(targets: &[(i64, Option<usize>, Option<u32>)], schedule: Sch
                 let mut fill = Vec::new();
                 let mut k = 1i64;
                 loop {
-                    let te = t - k * period_us;
+                    let Some(te) = k.checked_mul(period_us).and_then(|d| t.checked_sub(d)) else { break };
                     match prev {
                         Some(p) if te <= p => break,
                         None if k as usize > warmup => break,
                         _ => {}
                     }
                     fill.push(te);
+                    if plan.len() + fill.len() > MAX_WINDOWS {
+                        let first = plan.first().map_or(te, |w: &WindowSpec| w.t_end_us);
+                        return Err(too_many_windows(MAX_WINDOWS as u128 + 1, period_us, first, t));
+                    }
                     k += 1;
                 }
                 for &te in fill.iter().rev() {
@@ -249,14 +306,19 @@ pub fn plan_continuous(t_first: i64, t_last: i64, period_us: i64) -> Result<Vec<
     if period_us <= 0 {
         return Err(EventsError::InvalidArgument("window period must be > 0".into()));
     }
-    let mut plan = Vec::new();
-    let mut te = t_first + period_us;
-    // The last window still holds t_last when te > t_last.
-    while te - period_us <= t_last {
-        plan.push(WindowSpec { t_end_us: te, gt_index: None, file_index: None });
-        te += period_us;
+    if t_last < t_first {
+        return Ok(Vec::new());
     }
-    Ok(plan)
+    // The last window still holds t_last: n windows, the last ending after t_last.
+    let n = (t_last as i128 - t_first as i128) / period_us as i128 + 1;
+    if n > MAX_WINDOWS as i128 {
+        return Err(too_many_windows(n as u128, period_us, t_first, t_last));
+    }
+    let last_end = t_first as i128 + n * period_us as i128;
+    if last_end > i64::MAX as i128 {
+        return Err(EventsError::InvalidArgument(format!("windows after {t_last} us leave the i64 microsecond clock")));
+    }
+    Ok((1..=n as i64).map(|k| WindowSpec { t_end_us: t_first + k * period_us, gt_index: None, file_index: None }).collect())
 }
 
 #[cfg(test)]
@@ -285,6 +347,21 @@ mod tests {
         let plan = plan_continuous(0, 100, 50).unwrap();
         let ends: Vec<i64> = plan.iter().map(|s| s.t_end_us).collect();
         assert_eq!(ends, vec![50, 100, 150]);
+    }
+
+    #[test]
+    fn plans_are_bounded_and_never_overflow() {
+        let e = plan_continuous(0, 10_000_000_000_000, 50_000).unwrap_err().to_string();
+        assert!(e.contains("200000001 windows") && e.contains("limit of 1000000"), "{e}");
+        assert!(plan_continuous(i64::MAX - 10, i64::MAX - 1, 50_000).is_err());
+        assert!(plan_continuous(5, 4, 10).unwrap().is_empty());
+        let targets = [(0, None, None), (1_000_000_000_000, None, None)];
+        let e = plan_windows(&targets, Schedule::Dense { period_us: 1000, warmup: 0 }).unwrap_err().to_string();
+        assert!(e.contains("limit of 1000000"), "{e}");
+        let near_min = [(i64::MIN + 5, None, None)];
+        assert_eq!(plan_windows(&near_min, Schedule::Dense { period_us: 50, warmup: 3 }).unwrap().len(), 1);
+        assert!(check_window_us(1).unwrap_err().to_string().contains("1000..=10000000"));
+        assert!(check_sensor_size(SensorSize { height: 200_000, width: 4 }, "x").is_err());
     }
 
     #[test]

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{format_err, io_err, EventsError, Result};
 use crate::events::Disparity;
-use crate::memory::read_npy;
+use crate::npy::NpyFile;
 use crate::png_io::read_u16_png;
 
 #[derive(Debug, Clone, PartialEq)]
@@ -39,11 +39,10 @@ pub fn list_frames(path: &Path) -> Result<Vec<(String, FrameRef)>> {
         }
         Ok(out)
     } else if path.extension().is_some_and(|e| e == "npy") {
-        let header = read_npy_file(path)?;
-        match header.shape.as_slice() {
-            [n, _, _] => Ok((0..*n as usize)
-                .map(|i| (format!("{i:06}"), FrameRef::Stack { path: path.into(), index: i }))
-                .collect()),
+        let f = NpyFile::open(path)?;
+        match f.header().shape.as_slice() {
+            [_, h, w] | [h, w] if h * w == 0 => Err(format_err(path, format!("shape {:?}: empty frames", f.header().shape))),
+            [n, _, _] => Ok((0..*n).map(|i| (format!("{i:06}"), FrameRef::Stack { path: path.into(), index: i })).collect()),
             [_, _] => Ok(vec![("000000".into(), FrameRef::Npy(path.into()))]),
             s => Err(format_err(path, format!("shape {s:?}, expected [N, H, W] or [H, W]"))),
         }
@@ -53,12 +52,6 @@ pub fn list_frames(path: &Path) -> Result<Vec<(String, FrameRef)>> {
     } else {
         Err(EventsError::Missing { path: path.into(), what: "a folder of PNG/npy disparity maps or an .npy".into() })
     }
-}
-
-fn read_npy_file(path: &Path) -> Result<crate::memory::Array> {
-    let bytes = std::fs::read(path).map_err(io_err(path))?;
-    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| format_err(path, format!("npy: {e}")))?;
-    read_npy(npy, path, "array")
 }
 
 /// Load a frame. PNGs decode as DSEC (`v / 256`); as ground truth (`gt`), PNG 0 is NaN
@@ -71,49 +64,52 @@ pub fn load_frame(frame: &FrameRef, gt: bool) -> Result<Disparity> {
             Disparity::new(h, w, values)
         }
         FrameRef::Npy(p) => {
-            let a = read_npy_file(p)?;
-            match a.shape.as_slice() {
-                [h, w] => Disparity::new(*h as usize, *w as usize, a.data.iter().map(|&v| v as f32).collect()),
-                s => Err(format_err(p, format!("shape {s:?}, expected [H, W]"))),
+            let f = NpyFile::open(p)?;
+            match f.header().shape[..] {
+                [h, w] => Disparity::new(h, w, f.read_all_f32()?),
+                ref s => Err(format_err(p, format!("shape {s:?}, expected [H, W]"))),
             }
         }
-        FrameRef::Stack { path, index } => {
-            // A stack is read whole per frame only through `FrameStackCache`; keep this simple path
-            // for single use.
-            let a = read_npy_file(path)?;
-            stack_frame(&a, path, *index)
-        }
+        FrameRef::Stack { .. } => FrameLoader::default().load(frame, gt),
     }
 }
 
-fn stack_frame(a: &crate::memory::Array, path: &Path, index: usize) -> Result<Disparity> {
-    match a.shape.as_slice() {
-        [n, h, w] if index < *n as usize => {
-            let (h, w) = (*h as usize, *w as usize);
-            let v = a.data[index * h * w..(index + 1) * h * w].iter().map(|&v| v as f32).collect();
+/// One frame of an open `[N, H, W]` stack: a positioned read of C-order files; Fortran-order
+/// stacks are reordered whole once (their frames are spread over the file).
+fn stack_frame(f: &NpyFile, whole: &mut Option<Vec<f32>>, path: &Path, index: usize) -> Result<Disparity> {
+    match f.header().shape[..] {
+        [n, h, w] if index < n => {
+            let len = h * w;
+            if !f.header().fortran_order {
+                return Disparity::new(h, w, f.read_f32(index * len, len)?);
+            }
+            if whole.is_none() {
+                *whole = Some(f.read_all_f32()?);
+            }
+            let v = whole.as_ref().map(|v| v[index * len..(index + 1) * len].to_vec()).unwrap_or_default();
             Disparity::new(h, w, v)
         }
-        s => Err(format_err(path, format!("frame {index} outside shape {s:?}"))),
+        ref s => Err(format_err(path, format!("frame {index} outside shape {s:?}"))),
     }
 }
 
-/// Loads frames, reading each `.npy` stack from disk once.
+/// Loads frames, keeping the last `.npy` stack open (one read per frame).
 #[derive(Default)]
 pub struct FrameLoader {
-    cached: Option<(PathBuf, crate::memory::Array)>,
+    open: Option<(PathBuf, NpyFile, Option<Vec<f32>>)>,
 }
 
 impl FrameLoader {
     pub fn load(&mut self, frame: &FrameRef, gt: bool) -> Result<Disparity> {
         match frame {
             FrameRef::Stack { path, index } => {
-                if let Some((p, a)) = &self.cached {
-                    if p == path {
-                        return stack_frame(a, path, *index);
-                    }
-                }
-                let (_, a) = self.cached.insert((path.clone(), read_npy_file(path)?));
-                stack_frame(a, path, *index)
+                let (p, f, mut whole) = match self.open.take() {
+                    Some(o) if &o.0 == path => o,
+                    _ => (path.clone(), NpyFile::open(path)?, None),
+                };
+                let r = stack_frame(&f, &mut whole, path, *index);
+                self.open = Some((p, f, whole));
+                r
             }
             other => load_frame(other, gt),
         }

@@ -9,15 +9,18 @@ pub mod events;
 pub mod frames;
 pub mod memory;
 pub mod mvsec;
+pub mod npy;
 pub mod open;
 pub mod png_io;
 pub mod prophesee;
+pub mod sequence;
 mod stream;
 pub mod submission;
 pub mod voxel;
 
 pub use error::{Camera, EventsError, Result};
 pub use events::{
+    check_sensor_size, check_window_us, MAX_SENSOR_SIDE, MAX_WINDOWS, MAX_WINDOW_US, MIN_WINDOW_US,
     plan_continuous, plan_windows, Disparity, DropCounts, Events, Schedule, SensorSize, StereoWindow, WindowSource,
     WindowSpec, Windows,
 };

@@ -1,11 +1,13 @@
 //! Stereo streams held in memory (npz / npy files), and the back-to-back window source over
 //! any two time-ordered event buffers.
 
-use std::io::Read;
 use std::path::Path;
 
-use crate::error::{format_err, io_err, Camera, EventsError, Result};
-use crate::events::{DropCounts, Events, SensorSize, StereoWindow, WindowSource};
+use crate::error::{format_err, Camera, EventsError, Result};
+use crate::npy;
+use crate::events::{
+    check_sensor_size, check_window_us, plan_continuous, DropCounts, Events, SensorSize, StereoWindow, WindowSource,
+};
 
 /// Back-to-back windows over two in-memory streams, from the later first event to the earlier
 /// last event (windows exist only where both cameras have data).
@@ -43,9 +45,8 @@ fn sanitize(ev: Events, camera: Camera, sensor: SensorSize, dropped: &mut u64) -
 
 impl MemoryPair {
     pub fn new(left: Events, right: Events, sensor: SensorSize, window_us: i64) -> Result<Self> {
-        if window_us <= 0 {
-            return Err(EventsError::InvalidArgument("window length must be > 0".into()));
-        }
+        check_window_us(window_us)?;
+        check_sensor_size(sensor, "the sensor")?;
         let mut drops = DropCounts::default();
         let left = sanitize(left, Camera::Left, sensor, &mut drops.outside_sensor)?;
         let right = sanitize(right, Camera::Right, sensor, &mut drops.outside_sensor)?;
@@ -53,6 +54,10 @@ impl MemoryPair {
             (Some(&fl), Some(&ll), Some(&fr), Some(&lr)) => (fl.max(fr), ll.min(lr)),
             _ => (0, -1), // no windows
         };
+        if t_last >= t_first {
+            // The same bounds as a planned reader: count, and the last window's end on the clock.
+            plan_continuous(t_first, t_last, window_us)?;
+        }
         Ok(MemoryPair {
             left,
             right,
@@ -108,52 +113,6 @@ impl WindowSource for MemoryPair {
     }
 }
 
-/// A numeric npy array read as f64, with its shape (C order).
-pub(crate) struct Array {
-    pub(crate) shape: Vec<u64>,
-    pub(crate) data: Vec<f64>,
-}
-
-pub(crate) fn read_npy<R: Read>(npy: npyz::NpyFile<R>, path: &Path, name: &str) -> Result<Array> {
-    use npyz::TypeChar::*;
-    let bad = |what: String| format_err(path, format!("{name}: {what}"));
-    let shape = npy.shape().to_vec();
-    let fortran = npy.order() == npyz::Order::Fortran;
-    let dtype = npy.dtype();
-    let ts = match &dtype {
-        npyz::DType::Plain(ts) => ts.clone(),
-        other => return Err(bad(format!("unsupported dtype {}", other.descr()))),
-    };
-    let io = |e: std::io::Error| bad(format!("{e}"));
-    let data: Vec<f64> = match (ts.type_char(), ts.size_field()) {
-        (Float, 8) => npy.into_vec::<f64>().map_err(io)?,
-        (Float, 4) => npy.into_vec::<f32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Int, 8) => npy.into_vec::<i64>().map_err(io)?.into_iter().map(|v| v as f64).collect(),
-        (Int, 4) => npy.into_vec::<i32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Int, 2) => npy.into_vec::<i16>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Int, 1) => npy.into_vec::<i8>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Uint, 8) => npy.into_vec::<u64>().map_err(io)?.into_iter().map(|v| v as f64).collect(),
-        (Uint, 4) => npy.into_vec::<u32>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Uint, 2) => npy.into_vec::<u16>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Uint, 1) => npy.into_vec::<u8>().map_err(io)?.into_iter().map(f64::from).collect(),
-        (Bool, 1) => npy.into_vec::<bool>().map_err(io)?.into_iter().map(|b| b as u8 as f64).collect(),
-        _ => return Err(bad(format!("unsupported dtype {}", dtype.descr()))),
-    };
-    let data = if fortran && shape.len() == 2 {
-        let (r, c) = (shape[0] as usize, shape[1] as usize);
-        let mut out = vec![0.0; data.len()];
-        for i in 0..r {
-            for j in 0..c {
-                out[i * c + j] = data[j * r + i];
-            }
-        }
-        out
-    } else {
-        data
-    };
-    Ok(Array { shape, data })
-}
-
 /// Events from four columns: x, y (px), t (us; fractional values are rounded), p (> 0 is ON).
 fn events_from_columns(path: &Path, x: &[f64], y: &[f64], t: &[f64], p: &[f64]) -> Result<Events> {
     if x.len() != y.len() || x.len() != t.len() || x.len() != p.len() {
@@ -177,28 +136,25 @@ fn events_from_columns(path: &Path, x: &[f64], y: &[f64], t: &[f64], p: &[f64]) 
 pub fn read_camera_file(path: &Path, prefix: &str) -> Result<Events> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("npy") => {
-            let bytes = std::fs::read(path).map_err(io_err(path))?;
-            let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| format_err(path, format!("npy: {e}")))?;
-            let a = read_npy(npy, path, "array")?;
-            if a.shape.len() != 2 || a.shape[1] != 4 {
-                return Err(format_err(path, format!("shape {:?}, expected [N, 4] (x, y, t, p)", a.shape)));
+            let f = npy::NpyFile::open(path)?;
+            let shape = f.header().shape.clone();
+            if shape.len() != 2 || shape[1] != 4 {
+                return Err(format_err(path, format!("shape {shape:?}, expected [N, 4] (x, y, t, p)")));
             }
-            let col = |j: usize| a.data.iter().skip(j).step_by(4).copied().collect::<Vec<f64>>();
+            let data = f.read_all_f64()?;
+            let col = |j: usize| data.iter().skip(j).step_by(4).copied().collect::<Vec<f64>>();
             events_from_columns(path, &col(0), &col(1), &col(2), &col(3))
         }
         Some("npz") => {
-            let mut npz = npyz::npz::NpzArchive::open(path).map_err(io_err(path))?;
+            let mut npz = npy::open_npz(path)?;
             let mut get = |k: &str| -> Result<Vec<f64>> {
                 let name = format!("{prefix}{k}");
-                let npy = npz
-                    .by_name(&name)
-                    .map_err(|e| format_err(path, format!("{name}: {e}")))?
+                let (h, data) = npy::npz_member(&mut npz, path, &name)?
                     .ok_or_else(|| EventsError::Missing { path: path.into(), what: format!("array `{name}`") })?;
-                let a = read_npy(npy, path, &name)?;
-                if a.shape.len() != 1 {
-                    return Err(format_err(path, format!("{name} has shape {:?}, expected [N]", a.shape)));
+                if h.shape.len() != 1 {
+                    return Err(format_err(path, format!("{name} has shape {:?}, expected [N]", h.shape)));
                 }
-                Ok(a.data)
+                Ok(data)
             };
             let (x, y, t, p) = (get("x")?, get("y")?, get("t")?, get("p")?);
             events_from_columns(path, &x, &y, &t, &p)
@@ -209,21 +165,21 @@ pub fn read_camera_file(path: &Path, prefix: &str) -> Result<Events> {
 
 /// Sensor size stored in a pair npz as scalar arrays `height`, `width`, if present.
 pub fn npz_sensor_size(path: &Path) -> Result<Option<SensorSize>> {
-    let mut npz = npyz::npz::NpzArchive::open(path).map_err(io_err(path))?;
-    let mut get = |k: &str| -> Result<Option<f64>> {
-        match npz.by_name(k).map_err(|e| format_err(path, format!("{k}: {e}")))? {
+    let mut npz = npy::open_npz(path)?;
+    let mut get = |k: &str| -> Result<Option<usize>> {
+        match npy::npz_member(&mut npz, path, k)? {
             None => Ok(None),
-            Some(npy) => {
-                let a = read_npy(npy, path, k)?;
-                match a.data.as_slice() {
-                    [v] if *v >= 1.0 => Ok(Some(*v)),
-                    _ => Err(format_err(path, format!("{k} must be one positive number"))),
-                }
-            }
+            Some((_, data)) => match data.as_slice() {
+                [v] if *v >= 1.0 && *v <= crate::events::MAX_SENSOR_SIDE as f64 && v.fract() == 0.0 => Ok(Some(*v as usize)),
+                _ => Err(format_err(
+                    path,
+                    format!("{k} must be one whole number in 1..={}", crate::events::MAX_SENSOR_SIDE),
+                )),
+            },
         }
     };
     match (get("height")?, get("width")?) {
-        (Some(h), Some(w)) => Ok(Some(SensorSize { height: h as usize, width: w as usize })),
+        (Some(h), Some(w)) => Ok(Some(SensorSize { height: h, width: w })),
         (None, None) => Ok(None),
         _ => Err(format_err(path, "npz has only one of `height`, `width`")),
     }

@@ -4,9 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::dsec::check_storage;
 use crate::error::{format_err, h5_err, Camera, EventsError, Result};
 use crate::events::{
-    check_time_order, plan_windows, Disparity, DropCounts, Events, Schedule, SensorSize, StereoWindow, WindowSource,
+    check_time_order, check_window_us, window_start, plan_windows, Disparity, DropCounts, Events, Schedule, SensorSize, StereoWindow, WindowSource,
     WindowSpec,
 };
 
@@ -110,15 +111,14 @@ fn open_events(file: &hdf5::File, path: &Path, camera: Camera) -> Result<MvsecCa
         [n, 4] => *n,
         s => return Err(format_err(path, format!("`{name}` has shape {s:?}, expected [N, 4]"))),
     };
+    check_storage(&events, path, &name)?;
     Ok(MvsecCamera { camera, path: path.into(), events, n })
 }
 
 impl MvsecSequence {
     /// `data` holds the events; `gt` the depth (may be the same file).
     pub fn open(data: &Path, gt: &Path, opts: &MvsecOptions) -> Result<Self> {
-        if opts.window_us <= 0 {
-            return Err(EventsError::InvalidArgument("window length must be > 0".into()));
-        }
+        check_window_us(opts.window_us)?;
         let f = hdf5::File::open(data).map_err(h5_err(data))?;
         let left = open_events(&f, data, Camera::Left)?;
         let right = open_events(&f, data, Camera::Right)?;
@@ -157,11 +157,13 @@ impl MvsecGroundTruth {
         let g = hdf5::File::open(gt).map_err(h5_err(gt))?;
         let missing = |what: &str| EventsError::Missing { path: gt.into(), what: format!("dataset `{what}`") };
         let depth = g.dataset("davis/left/depth_image_rect").map_err(|_| missing("davis/left/depth_image_rect"))?;
-        let ts: Vec<f64> = g
-            .dataset("davis/left/depth_image_rect_ts")
-            .map_err(|_| missing("davis/left/depth_image_rect_ts"))?
-            .read_raw::<f64>()
-            .map_err(h5_err(gt))?;
+        let ts_ds = g.dataset("davis/left/depth_image_rect_ts").map_err(|_| missing("davis/left/depth_image_rect_ts"))?;
+        if ts_ds.ndim() != 1 {
+            return Err(format_err(gt, format!("depth_image_rect_ts has shape {:?}, expected [N]", ts_ds.shape())));
+        }
+        check_storage(&ts_ds, gt, "davis/left/depth_image_rect_ts")?;
+        check_storage(&depth, gt, "davis/left/depth_image_rect")?;
+        let ts: Vec<f64> = ts_ds.read_raw::<f64>().map_err(h5_err(gt))?;
         match depth.shape().as_slice() {
             [n, h, w] if *n == ts.len() && (*h, *w) == (MVSEC_SIZE.height, MVSEC_SIZE.width) => {}
             s => {
@@ -209,7 +211,7 @@ impl WindowSource for MvsecSequence {
 
     fn next_window(&mut self) -> Result<Option<StereoWindow>> {
         let Some(spec) = self.plan.get(self.next).copied() else { return Ok(None) };
-        let (t0, t1) = (spec.t_end_us - self.window_us, spec.t_end_us);
+        let (t0, t1) = (window_start(spec.t_end_us, self.window_us)?, spec.t_end_us);
         let left = self.left.read_window(t0, t1, MVSEC_SIZE, &mut self.drops.outside_sensor)?;
         let right = self.right.read_window(t0, t1, MVSEC_SIZE, &mut self.drops.outside_sensor)?;
         let gt = spec.gt_index.map(|i| self.gt.disparity(i)).transpose()?;

@@ -92,28 +92,14 @@ pub fn check_submission(dir: &Path, tests: &TestSet) -> Result<SubmissionReport>
 
 /// Writes a DSEC submission atomically (see the module doc).
 pub struct SubmissionWriter {
-    out: PathBuf,
-    staging: PathBuf,
+    staging: tes_staging::Staging,
     written: BTreeMap<String, BTreeSet<u32>>,
-    done: bool,
 }
 
 impl SubmissionWriter {
     /// Start a submission that will appear at `out`, which must not exist yet.
     pub fn create(out: &Path) -> Result<Self> {
-        if out.exists() {
-            return Err(EventsError::InvalidArgument(format!("{} already exists", out.display())));
-        }
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let name = out
-            .file_name()
-            .ok_or_else(|| EventsError::InvalidArgument(format!("{} is not a folder path", out.display())))?;
-        let staging = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
-        if staging.exists() {
-            std::fs::remove_dir_all(&staging).map_err(io_err(&staging))?;
-        }
-        std::fs::create_dir_all(&staging).map_err(io_err(&staging))?;
-        Ok(SubmissionWriter { out: out.into(), staging, written: BTreeMap::new(), done: false })
+        Ok(SubmissionWriter { staging: tes_staging::Staging::new(out)?, written: BTreeMap::new() })
     }
 
     /// Write the prediction for one test row. `disparity` is `[480, 640]` row-major, pixels.
@@ -129,32 +115,24 @@ impl SubmissionWriter {
         if !self.written.entry(sequence.into()).or_default().insert(file_index) {
             return Err(EventsError::InvalidArgument(format!("{sequence}/{file_index:06}.png written twice")));
         }
-        let dir = self.staging.join(sequence);
+        let _hold = self.staging.hold();
+        let dir = self.staging.dir().join(sequence);
         std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
         write_u16_png(&dir.join(format!("{file_index:06}.png")), height, width, &disparity_to_u16(disparity))
     }
 
     /// Check the staged submission against `tests` and move it to its final path.
-    pub fn finish(mut self, tests: &TestSet) -> Result<SubmissionReport> {
-        for seq in tests.keys() {
-            let d = self.staging.join(seq);
-            std::fs::create_dir_all(&d).map_err(io_err(&d))?;
-        }
-        let report = check_submission(&self.staging, tests)?;
-        if self.out.exists() {
-            return Err(EventsError::InvalidArgument(format!("{} appeared while writing", self.out.display())));
-        }
-        std::fs::rename(&self.staging, &self.out).map_err(io_err(&self.out))?;
-        self.done = true;
+    pub fn finish(self, tests: &TestSet) -> Result<SubmissionReport> {
+        let report = {
+            let _hold = self.staging.hold();
+            for seq in tests.keys() {
+                let d = self.staging.dir().join(seq);
+                std::fs::create_dir_all(&d).map_err(io_err(&d))?;
+            }
+            check_submission(self.staging.dir(), tests)?
+        };
+        self.staging.commit()?;
         Ok(report)
-    }
-}
-
-impl Drop for SubmissionWriter {
-    fn drop(&mut self) {
-        if !self.done {
-            let _ = std::fs::remove_dir_all(&self.staging);
-        }
     }
 }
 

@@ -73,6 +73,12 @@ pub enum PackageError {
     Exists(PathBuf),
     #[error("golden file {path}: {message}")]
     Golden { path: PathBuf, message: String },
+    #[error(transparent)]
+    Staging(#[from] tes_staging::StagingError),
+    #[error("{0} is not a regular file (a folder, FIFO or device)")]
+    NotRegular(PathBuf),
+    #[error("{path} is a symlink to {target}, outside the package")]
+    NotInside { path: PathBuf, target: PathBuf },
 }
 
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> PackageError {

@@ -48,6 +48,9 @@ pub struct Report {
     pub total_parameters: u64,
     pub total_flops: u64,
     pub files: BTreeMap<String, String>,
+    /// Whether `tes run` can stream the package: `yes: ...` or `no: <reason>` (packages on
+    /// disk only).
+    pub runnable: Option<String>,
 }
 
 fn types_of(m: &pb::ModelProto) -> HashMap<String, TypeInfo> {
@@ -198,18 +201,29 @@ fn build(
         total_flops: plan.iter().map(|s| s.flops).sum(),
         plan,
         files,
+        runnable: None,
     }
 }
 
 /// Report of a package on disk (loaded and verified).
 pub fn inspect_package(pkg: &Package) -> Result<Report, PackageError> {
+    // A package that does not hold together is refused, as `tes run` would refuse it.
+    crate::runnable::check_package(pkg)?;
     let mut subgraphs = BTreeMap::new();
     for step in &pkg.manifest.plan {
         if let Step::Subgraph { file, .. } = step {
             subgraphs.insert(file.clone(), pkg.subgraph_model(step)?);
         }
     }
-    Ok(build(Some(pkg.manifest.format_version), &pkg.manifest, &subgraphs, pkg.manifest.files.clone()))
+    let mut r = build(Some(pkg.manifest.format_version), &pkg.manifest, &subgraphs, pkg.manifest.files.clone());
+    r.runnable = Some(match crate::runnable::check_runnable(pkg) {
+        Ok(spec) => format!(
+            "yes: {} time bins, {}x{} sensor padded to {}x{}",
+            spec.bins, spec.input.height, spec.input.width, spec.input.padded_height, spec.input.padded_width
+        ),
+        Err(e) => format!("no: {e}"),
+    });
+    Ok(r)
 }
 
 /// Report of a model converted in memory (nothing written).
@@ -237,6 +251,9 @@ pub fn render(r: &Report) -> String {
     }
     if let Some(i) = r.input {
         let _ = writeln!(s, "input: {}x{} padded to {}x{} (the sensor size this package takes)", i.height, i.width, i.padded_height, i.padded_width);
+    }
+    if let Some(r) = &r.runnable {
+        let _ = writeln!(s, "runnable by `tes run`: {r}");
     }
     let _ = writeln!(s, "graph inputs:");
     for t in &r.inputs {

@@ -22,12 +22,14 @@ pub mod graph;
 pub mod inspect;
 pub mod manifest;
 pub mod package;
+pub mod runnable;
 pub mod types;
 pub mod weights;
 
 pub use error::{GraphError, PackageError, WeightsError};
 pub use manifest::{Dim, InputSize, Manifest, StateInit, StateSpec, Step, TensorSpec, FORMAT_VERSION};
 pub use package::{convert, convert_bytes, ConvertOptions, ConvertedPackage, Package};
+pub use runnable::{check_runnable, RunSpec};
 pub use tract_onnx::pb;
 
 /// ONNX IR versions accepted (the exporter writes 9; onnxruntime 1.31 reads up to 11).

@@ -205,23 +205,21 @@ pub fn convert(model_path: &Path, out: &Path, opts: &ConvertOptions) -> Result<C
 }
 
 fn write_dir(pkg: &ConvertedPackage, out: &Path) -> Result<(), PackageError> {
-    let parent = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let tmp = tempfile::Builder::new().prefix(".tes-convert-").tempdir_in(&parent).map_err(io_err(&parent))?;
-    for (name, bytes) in &pkg.files {
-        let p = tmp.path().join(name);
-        std::fs::write(&p, bytes).map_err(io_err(&p))?;
-    }
-    let json = serde_json::to_vec_pretty(&pkg.manifest).expect("manifest serializes");
-    let p = tmp.path().join(MANIFEST_FILE);
-    std::fs::write(&p, json).map_err(io_err(&p))?;
-    let tmp_path = tmp.keep();
-    std::fs::rename(&tmp_path, out).map_err(|e| {
-        let _ = std::fs::remove_dir_all(&tmp_path);
-        PackageError::Io { path: out.to_path_buf(), source: e }
+    let staging = tes_staging::Staging::new(out).map_err(|e| match e {
+        tes_staging::StagingError::Exists(p) => PackageError::Exists(p),
+        e => PackageError::Staging(e),
     })?;
+    {
+        let _hold = staging.hold();
+        for (name, bytes) in &pkg.files {
+            let p = staging.dir().join(name);
+            std::fs::write(&p, bytes).map_err(io_err(&p))?;
+        }
+        let json = serde_json::to_vec_pretty(&pkg.manifest).expect("manifest serializes");
+        let p = staging.dir().join(MANIFEST_FILE);
+        std::fs::write(&p, json).map_err(io_err(&p))?;
+    }
+    staging.commit()?;
     Ok(())
 }
 
@@ -240,12 +238,30 @@ fn plain_name(name: &str) -> bool {
         && name != MANIFEST_FILE
 }
 
+/// Refuses a package file that is not a regular file (a FIFO would block the read, a device
+/// never end it) or a symlink whose target lies outside the package folder.
+fn check_inside(dir: &Path, p: &Path) -> Result<(), PackageError> {
+    let meta = std::fs::symlink_metadata(p).map_err(io_err(p))?;
+    if meta.file_type().is_symlink() {
+        let target = p.canonicalize().map_err(io_err(p))?;
+        let root = dir.canonicalize().map_err(io_err(dir))?;
+        if !target.starts_with(&root) {
+            return Err(PackageError::NotInside { path: p.to_path_buf(), target });
+        }
+    }
+    if !std::fs::metadata(p).map_err(io_err(p))?.is_file() {
+        return Err(PackageError::NotRegular(p.to_path_buf()));
+    }
+    Ok(())
+}
+
 impl Package {
     /// Loads `dir/manifest.json`, checks the format version, that every file the manifest names
     /// is listed with a checksum, and that every listed file has that sha256.
     pub fn load(dir: impl AsRef<Path>) -> Result<Package, PackageError> {
         let dir = dir.as_ref().to_path_buf();
         let mpath = dir.join(MANIFEST_FILE);
+        check_inside(&dir, &mpath)?;
         let text = std::fs::read(&mpath).map_err(io_err(&mpath))?;
         // The version first, so a future format is reported as such, not as a parse error.
         let raw: serde_json::Value =
@@ -288,6 +304,7 @@ impl Package {
     pub fn read_verified(&self, file: &str) -> Result<Vec<u8>, PackageError> {
         let expected = self.manifest.files.get(file).ok_or_else(|| PackageError::Unlisted(file.into()))?;
         let p = self.path(file);
+        check_inside(&self.dir, &p)?;
         let bytes = std::fs::read(&p).map_err(io_err(&p))?;
         let actual = sha256_hex(&bytes);
         if &actual != expected {

@@ -169,3 +169,143 @@ fn fuzz_decode_check_cut() {
     eprintln!("fuzz: {cases} cases in {secs} s (seed {seed})");
     assert!(cases > 0);
 }
+
+/// Interesting JSON numbers: the sizes that aborted or panicked before they were checked.
+const NUMBERS: &[f64] = &[-1.0, 0.0, 1.0, 2.0, 3.0, 7.0, 1e9, 4294967296.0, 4.611686018427388e18, 1.8446744073709552e19, 1e300, 0.5];
+
+fn mutate_json(rng: &mut Rng, v: &mut serde_json::Value, depth: usize) {
+    use serde_json::Value;
+    let here = depth > 6 || rng.below(3) == 0;
+    match v {
+        Value::Object(map) if !map.is_empty() && !here => {
+            let k = map.keys().nth(rng.below(map.len())).cloned().unwrap_or_default();
+            if rng.below(12) == 0 {
+                map.remove(&k);
+            } else if let Some(c) = map.get_mut(&k) {
+                mutate_json(rng, c, depth + 1);
+            }
+        }
+        Value::Array(a) if !a.is_empty() && !here => match rng.below(10) {
+            0 => {
+                let k = rng.below(a.len());
+                a.remove(k);
+            }
+            1 => {
+                let k = rng.below(a.len());
+                let dup = a[k].clone();
+                a.push(dup);
+            }
+            2 => {
+                let (i, j) = (rng.below(a.len()), rng.below(a.len()));
+                a.swap(i, j);
+            }
+            _ => {
+                let k = rng.below(a.len());
+                mutate_json(rng, &mut a[k], depth + 1);
+            }
+        },
+        Value::Number(_) | Value::Null | Value::Bool(_) => {
+            *v = match rng.below(6) {
+                0 => Value::String("?".into()),
+                1 => Value::Null,
+                _ => serde_json::json!(NUMBERS[rng.below(NUMBERS.len())] as i64).clone(),
+            };
+            if rng.below(6) == 0 {
+                *v = serde_json::Number::from_f64(NUMBERS[rng.below(NUMBERS.len())]).map_or(Value::Null, Value::Number);
+            }
+        }
+        Value::String(s) => {
+            let names = ["voxel_left", "voxel_right", "prev_f", "next_f", "disparity", "s", "d", "subgraph_00.onnx", "fused.onnx", "../x", "", "tes", "SpatialWarp", "Entropy", "float64"];
+            *s = names[rng.below(names.len())].into();
+        }
+        _ => {
+            *v = serde_json::json!([1, 2, 4, 6]);
+        }
+    }
+}
+
+/// Mutated manifests (and, with their checksum updated, mutated subgraphs) of a tiny TES step
+/// package: loading, the runnable check and inspect return `Ok` or a typed error, never panic;
+/// a package that passes the check has the shapes a stream allocates.
+#[test]
+fn fuzz_manifest_then_load() {
+    let secs: f64 = std::env::var("TES_FUZZ_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(3.0);
+    let seed: u64 = std::env::var("TES_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0x3a_41f);
+    let mut rng = Rng(seed | 1);
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("m.onnx");
+    std::fs::write(&src, encode_model(&tiny_step())).unwrap();
+    let good = dir.path().join("good");
+    tes_model::convert(&src, &good, &Default::default()).unwrap();
+    let good_pkg = tes_model::Package::load(&good).unwrap();
+    let spec = tes_model::check_runnable(&good_pkg).expect("the seed package is runnable");
+    assert_eq!((spec.bins, spec.input.height, spec.input.padded_width), (2, 3, 6));
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(good.join("manifest.json")).unwrap()).unwrap();
+    let files: Vec<String> = good_pkg.manifest.files.keys().cloned().collect();
+    let pkg = dir.path().join("pkg");
+    std::fs::create_dir(&pkg).unwrap();
+    for f in &files {
+        std::fs::copy(good.join(f), pkg.join(f)).unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs_f64(secs);
+    let (mut cases, mut runnable) = (0u64, 0u64);
+    while Instant::now() < deadline {
+        let mut m = manifest.clone();
+        for _ in 0..1 + rng.below(3) {
+            mutate_json(&mut rng, &mut m, 0);
+        }
+        let mut touched = None;
+        if rng.below(4) == 0 {
+            // A garbage or mutated subgraph whose checksum matches.
+            let f = &files[rng.below(files.len())];
+            let mut b = std::fs::read(good.join(f)).unwrap();
+            for _ in 0..1 + rng.below(4) {
+                match rng.below(3) {
+                    0 if !b.is_empty() => {
+                        let k = rng.below(b.len());
+                        b[k] ^= 1 << rng.below(8);
+                    }
+                    1 => {
+                        let k = rng.below(b.len() + 1);
+                        b.truncate(k);
+                    }
+                    _ => b = (0..rng.below(64)).map(|_| rng.next() as u8).collect(),
+                }
+            }
+            std::fs::write(pkg.join(f), &b).unwrap();
+            if let Some(files) = m.get_mut("files").and_then(|v| v.as_object_mut()) {
+                files.insert(f.clone(), tes_model::package::sha256_hex(&b).into());
+            }
+            touched = Some(f.clone());
+        }
+        let text = if rng.below(10) == 0 {
+            let mut t = serde_json::to_vec(&m).unwrap();
+            let k = rng.below(t.len() + 1);
+            t.truncate(k);
+            t
+        } else {
+            serde_json::to_vec(&m).unwrap()
+        };
+        std::fs::write(pkg.join("manifest.json"), text).unwrap();
+        if let Ok(p) = tes_model::Package::load(&pkg) {
+            let _ = tes_model::inspect::inspect_package(&p);
+            if let Ok(spec) = tes_model::check_runnable(&p) {
+                runnable += 1;
+                // What a stream allocates is what the graphs take, within the bounds.
+                let i = spec.input;
+                assert!(i.height >= 1 && i.height <= i.padded_height && i.width >= 1 && i.width <= i.padded_width);
+                assert!(spec.bins >= 1);
+                for s in &p.manifest.states {
+                    let n = s.shape.iter().try_fold(1u64, |a, &d| u64::try_from(d).ok().and_then(|d| a.checked_mul(d)));
+                    assert!(n.is_some_and(|n| n * 4 <= tes_model::runnable::MAX_STREAM_BYTES), "{:?}", s.shape);
+                }
+            }
+        }
+        if let Some(f) = touched {
+            std::fs::copy(good.join(&f), pkg.join(&f)).unwrap();
+        }
+        cases += 1;
+    }
+    eprintln!("fuzz: {cases} manifest cases in {secs} s (seed {seed}), {runnable} passed the runnable check");
+    assert!(cases > 0);
+}

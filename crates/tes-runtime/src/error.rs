@@ -32,6 +32,12 @@ pub enum RuntimeError {
     #[error("the package cannot be run: {0}")]
     Unsupported(String),
 
+    #[error("invalid option: {0}")]
+    InvalidOption(String),
+
+    #[error("cannot allocate {what}: {bytes} bytes")]
+    Allocation { what: String, bytes: u64 },
+
     #[error("input `{name}`: expected shape {expected}, got {got:?}")]
     InputShape { name: String, expected: String, got: Vec<usize> },
 

@@ -36,5 +36,5 @@ pub mod ort_env;
 mod stream;
 
 pub use error::{Result, RuntimeError, ORT_LIBRARY_HINT};
-pub use model::{family, named_intermediates, Backend, Mode, Model, ModelOptions, NAMED_INTERMEDIATES, OFFICIAL_NAMED_INTERMEDIATES};
+pub use model::{family, named_intermediates, Backend, Mode, Model, ModelOptions, MAX_INTRA_THREADS, NAMED_INTERMEDIATES, OFFICIAL_NAMED_INTERMEDIATES};
 pub use stream::{StepTimes, Stream, StreamOptions, Trace};

@@ -71,6 +71,10 @@ impl std::str::FromStr for Mode {
     }
 }
 
+/// The most intra-op threads a model accepts (each ONNX Runtime session and the kernel pool
+/// start this many).
+pub const MAX_INTRA_THREADS: usize = 256;
+
 /// Options of [`Model::load`].
 #[derive(Debug, Clone)]
 pub struct ModelOptions {
@@ -229,10 +233,6 @@ fn unsupported(msg: impl Into<String>) -> RuntimeError {
     RuntimeError::Unsupported(msg.into())
 }
 
-fn spec_dims(shape: &Option<Vec<tes_model::Dim>>) -> Option<Vec<i64>> {
-    shape.as_ref()?.iter().map(|d| d.fixed()).collect()
-}
-
 /// Adds every tensor of `wanted` that a node of `model` produces, and that is not an output
 /// yet, as a float output (shape left to the runtime); returns the names added.
 fn expose_outputs(model: &mut pb::ModelProto, wanted: &[String]) -> Vec<String> {
@@ -280,29 +280,13 @@ impl Model {
     /// Compiles an already loaded package.
     pub fn from_package(pkg: &Package, backend: Backend, options: &ModelOptions) -> Result<Model> {
         let m = &pkg.manifest;
-        let input = m.input.ok_or_else(|| unsupported("the manifest has no `input` size (tes.input)"))?;
-        let spec = |name: &str| m.inputs.iter().find(|t| t.name == name);
-        let mut bins = None;
-        for name in ["voxel_left", "voxel_right"] {
-            let t = spec(name).ok_or_else(|| unsupported(format!("the graph has no input `{name}`")))?;
-            let dims = spec_dims(&t.shape).ok_or_else(|| unsupported(format!("input `{name}` has no static shape")))?;
-            let want_hw = [input.padded_height as i64, input.padded_width as i64];
-            if t.dtype != "float32" || dims.len() != 4 || dims[0] != 1 || dims[2..] != want_hw {
-                return Err(unsupported(format!(
-                    "input `{name}` is {} {:?}, expected float32 [1, B, {}, {}]",
-                    t.dtype, dims, want_hw[0], want_hw[1]
-                )));
-            }
-            bins = Some(dims[1] as usize);
-        }
-        let bins = bins.expect("two voxel inputs checked");
-        if !m.outputs.iter().any(|o| o.name == "disparity") {
-            return Err(unsupported("the graph has no output `disparity`"));
-        }
-        for s in &m.states {
-            if s.dtype != "float32" || s.shape.iter().any(|&d| d < 0) {
-                return Err(unsupported(format!("state `{}` is {} {:?}; only static float32 states are carried", s.input, s.dtype, s.shape)));
-            }
+        // Every declared size checked against the graphs before anything is allocated.
+        let tes_model::RunSpec { input, bins } = tes_model::check_runnable(pkg)?;
+        if options.intra_threads > MAX_INTRA_THREADS {
+            return Err(RuntimeError::InvalidOption(format!(
+                "{} intra-op threads requested, the limit is {MAX_INTRA_THREADS}",
+                options.intra_threads
+            )));
         }
         let intra = options.intra_threads.max(1);
         let ort_config = match backend {
@@ -313,7 +297,7 @@ impl Model {
         let wanted: Vec<String> = named_intermediates(&m.config).iter().map(|s| s.to_string()).collect();
         let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
-            let mut proto = tes_model::graph::decode_model(&bytes).map_err(tes_model::PackageError::from)?;
+            let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
             let mut bytes = bytes;
             if custom_ops && ort_config.is_none() {
                 // The fused graph carries few shapes; the subgraphs' value infos give tract
@@ -420,6 +404,17 @@ impl Model {
         Stream::new(self.clone(), self.inner.stream_options.clone())
     }
 
+    /// [`Model::stream`], with its state and input buffers reserved fallibly: memory that is not
+    /// there is an error, not an abort.
+    pub fn try_stream(&self) -> Result<Stream> {
+        let inner = &self.inner;
+        let (b, h, w) = (inner.bins, inner.input.padded_height as usize, inner.input.padded_width as usize);
+        let state = inner.states.iter().map(|s| try_zeros(&s.shape, &s.input)).collect::<Result<Vec<_>>>()?;
+        let dims = [1, b as i64, h as i64, w as i64];
+        let voxels = [try_zeros(&dims, "voxel_left")?, try_zeros(&dims, "voxel_right")?];
+        Ok(Stream::with_buffers(self.clone(), inner.stream_options.clone(), state, voxels))
+    }
+
     /// A new stream with its own options.
     pub fn stream_with(&self, options: StreamOptions) -> Stream {
         Stream::new(self.clone(), options)
@@ -466,6 +461,19 @@ fn assert_send_sync() {
     is::<Model>();
     fn send<T: Send>() {}
     send::<Stream>();
+}
+
+/// Zeros of `shape` (checked by `check_runnable`: non-negative, bounded), reserved fallibly.
+pub(crate) fn try_zeros(shape: &[i64], what: &str) -> Result<ArrayD<f32>> {
+    let dims: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
+    let n = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    let bytes = n.map_or(u64::MAX, |n| n as u64 * 4);
+    let fail = || RuntimeError::Allocation { what: format!("`{what}` {shape:?}"), bytes };
+    let n = n.ok_or_else(fail)?;
+    let mut v: Vec<f32> = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| fail())?;
+    v.resize(n, 0.0);
+    ArrayD::from_shape_vec(dims, v).map_err(|_| fail())
 }
 
 pub(crate) fn zeros(shape: &[i64]) -> ArrayD<f32> {

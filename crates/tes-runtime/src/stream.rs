@@ -63,6 +63,10 @@ impl Stream {
         Stream { model, options, state, voxels, last_t_us: None, frames: 0, resets: 0 }
     }
 
+    pub(crate) fn with_buffers(model: Model, options: StreamOptions, state: Vec<ArrayD<f32>>, voxels: [ArrayD<f32>; 2]) -> Stream {
+        Stream { model, options, state, voxels, last_t_us: None, frames: 0, resets: 0 }
+    }
+
     pub fn model(&self) -> &Model {
         &self.model
     }

@@ -186,6 +186,9 @@ fn bench_python(args: &BenchArgs) -> Result<serde_json::Value> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
+    if args.frames == 0 {
+        bail!("--frames 0: at least one timed frame is needed for a latency");
+    }
     let (backends, ort_library) = choose_backends(&args.backend, &[Backend::Ort, Backend::Tract], args.ort_lib.as_deref())?;
     let mut results = Vec::new();
     for &b in &backends {

@@ -178,7 +178,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
             mvsec.add(pred, g)?;
             dsec_eval.add(pred, g)?;
         }
-        write_pair_png(&staging.dir.join(format!("{:06}.png", win.index)), &disp, gt, max_disp)?;
+        let _hold = staging.hold();
+        write_pair_png(&staging.dir().join(format!("{:06}.png", win.index)), &disp, gt, max_disp)?;
         frames += 1;
         bar.inc(1);
     }

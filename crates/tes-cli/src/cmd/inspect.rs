@@ -17,8 +17,18 @@ pub struct InspectArgs {
 pub fn run(a: InspectArgs) -> anyhow::Result<()> {
     let report = if a.path.is_dir() {
         let pkg = Package::load(&a.path).with_context(|| format!("loading package {}", a.path.display()))?;
-        inspect_package(&pkg)?
+        let report = inspect_package(&pkg)?;
+        // A TES step graph (it takes voxel grids) must be one `tes run` can load.
+        if let Some(why) = report.runnable.as_deref().and_then(|r| r.strip_prefix("no: ")) {
+            if pkg.manifest.inputs.iter().any(|t| t.name == "voxel_left") {
+                anyhow::bail!("{}: `tes run` would refuse this package: {why}", a.path.display());
+            }
+        }
+        report
     } else {
+        if !a.path.is_file() {
+            anyhow::bail!("{}: not a package folder or a regular file", a.path.display());
+        }
         let bytes = std::fs::read(&a.path).with_context(|| format!("reading {}", a.path.display()))?;
         let pkg = convert_bytes(&bytes, None, None).with_context(|| format!("checking {}", a.path.display()))?;
         inspect_converted(&pkg)

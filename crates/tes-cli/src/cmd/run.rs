@@ -72,30 +72,27 @@ struct Frame {
 
 /// Where frames come from.
 enum Source {
-    Voxels { left: ArrayD<f32>, right: ArrayD<f32>, t_us: Option<Vec<i64>>, next: usize },
+    Voxels(tes_events::sequence::VoxelSequence),
     Events { src: Box<dyn WindowSource>, gridder: tes_events::VoxelGridder, sensor: SensorSize, outside_grid: u64 },
 }
 
 impl Source {
     fn len(&self) -> Option<usize> {
         match self {
-            Source::Voxels { left, .. } => Some(left.shape()[0]),
+            Source::Voxels(seq) => Some(seq.len()),
             Source::Events { src, .. } => src.len_hint(),
         }
     }
 
     fn next(&mut self) -> Result<Option<Frame>> {
         match self {
-            Source::Voxels { left, right, t_us, next } => {
-                if *next >= left.shape()[0] {
-                    return Ok(None);
-                }
-                let i = *next;
-                *next += 1;
+            Source::Voxels(seq) => {
+                let (b, h, w) = seq.grid_shape();
+                let Some(f) = seq.next_frame()? else { return Ok(None) };
                 Ok(Some(Frame {
-                    left: left.index_axis(ndarray::Axis(0), i).to_owned(),
-                    right: right.index_axis(ndarray::Axis(0), i).to_owned(),
-                    t_us: t_us.as_ref().map(|t| t[i]),
+                    left: ArrayD::from_shape_vec(IxDyn(&[b, h, w]), f.left)?,
+                    right: ArrayD::from_shape_vec(IxDyn(&[b, h, w]), f.right)?,
+                    t_us: f.t_us,
                     file_index: None,
                     name: None,
                 }))
@@ -127,37 +124,6 @@ impl Source {
     }
 }
 
-fn read_npy_f32(path: &Path) -> Result<ArrayD<f32>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let npy = npyz::NpyFile::new(&bytes[..]).with_context(|| format!("{}: not an .npy file", path.display()))?;
-    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
-    let data: Vec<f32> = npy.into_vec().with_context(|| format!("{}: expected float32 data", path.display()))?;
-    Ok(ArrayD::from_shape_vec(IxDyn(&shape), data)?)
-}
-
-fn read_voxel_safetensors(path: &Path) -> Result<(ArrayD<f32>, ArrayD<f32>, Option<Vec<i64>>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{}: not a safetensors file", path.display()))?;
-    let f32_tensor = |name: &str| -> Result<ArrayD<f32>> {
-        let v = st.tensor(name).map_err(|_| anyhow!("{}: no tensor `{name}` (expected voxel_left, voxel_right [T,B,H,W])", path.display()))?;
-        if v.dtype() != safetensors::Dtype::F32 {
-            bail!("{}: `{name}` is {:?}, expected F32", path.display(), v.dtype());
-        }
-        let data = v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        Ok(ArrayD::from_shape_vec(IxDyn(v.shape()), data)?)
-    };
-    let left = f32_tensor("voxel_left")?;
-    let right = f32_tensor("voxel_right")?;
-    let t = match st.tensor("t_us") {
-        Ok(v) if v.dtype() == safetensors::Dtype::I64 => {
-            Some(v.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
-        }
-        Ok(v) => bail!("{}: `t_us` is {:?}, expected I64", path.display(), v.dtype()),
-        Err(_) => None,
-    };
-    Ok((left, right, t))
-}
-
 fn extension(p: &Path) -> String {
     p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default()
 }
@@ -165,10 +131,10 @@ fn extension(p: &Path) -> String {
 /// The DSEC test rows for `--dsec-submission`, by sequence name (the folder's name).
 type Tests = Option<(String, tes_events::submission::TestSet)>;
 
-fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
-    let size = model.input_size();
+fn open_source(args: &RunArgs, spec: tes_model::RunSpec) -> Result<(Source, Tests)> {
+    let size = spec.input;
     let sensor = SensorSize { height: size.height as usize, width: size.width as usize };
-    let bins = model.bins();
+    let bins = spec.bins;
     let paths: Vec<PathBuf> = match (&args.events_right, args.events.split_once(',')) {
         (Some(r), _) => vec![PathBuf::from(&args.events), r.clone()],
         (None, Some((l, r))) => vec![PathBuf::from(l), PathBuf::from(r)],
@@ -183,7 +149,7 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
         bail!("--test-csv needs a DSEC sequence folder as --events");
     }
     if paths.len() == 1 && matches!(extension(first).as_str(), "npy" | "safetensors") {
-        return Ok((voxel_source(first)?, None));
+        return Ok((voxel_source(first, spec)?, None));
     }
     let mut tests = None;
     let mut opts = tes_events::open::OpenOptions { window_us: args.window_us, sensor: Some(sensor), ..Default::default() };
@@ -194,9 +160,12 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .ok_or_else(|| anyhow!("cannot name the sequence folder {}", first.display()))?;
-        // The rectified frame is the rectify map's (480 x 640 for DSEC itself); the size check
-        // below compares it with the model's.
+        // The rectified frame is the left rectify map's (480 x 640 for DSEC itself): the model's
+        // size before the sequence is opened.
         let s = tes_events::dsec::sequence_sensor_size(first)?;
+        if s != sensor {
+            bail!("the events are {}x{}, the model takes {}x{} (sensor size of the package)", s.height, s.width, sensor.height, sensor.width);
+        }
         let dsec_size = tes_events::dsec::DSEC_SIZE;
         if args.dsec_submission.is_some() && s != dsec_size {
             bail!("--dsec-submission: the benchmark takes {}x{} disparity, this sequence is {}x{}", dsec_size.height, dsec_size.width, s.height, s.width);
@@ -228,31 +197,20 @@ fn open_source(args: &RunArgs, model: &Model) -> Result<(Source, Tests)> {
     Ok((Source::Events { src, gridder, sensor: s, outside_grid: 0 }, tests))
 }
 
-/// A voxel-grid sequence: `.npy` [T, 2, B, H, W] or `.safetensors` (`voxel_left`, `voxel_right`).
-fn voxel_source(path: &Path) -> Result<Source> {
-    Ok(match extension(path).as_str() {
-        "npy" => {
-            let a = read_npy_f32(path)?;
-            if a.ndim() != 5 || a.shape()[1] != 2 {
-                bail!("{}: shape {:?}, expected [T, 2, B, H, W] (left and right voxel grids)", path.display(), a.shape());
-            }
-            let left = a.index_axis(ndarray::Axis(1), 0).to_owned();
-            let right = a.index_axis(ndarray::Axis(1), 1).to_owned();
-            Source::Voxels { left, right, t_us: None, next: 0 }
-        }
-        _ => {
-            let (left, right, t_us) = read_voxel_safetensors(path)?;
-            if left.ndim() != 4 || left.shape() != right.shape() {
-                bail!("{}: voxel_left {:?} and voxel_right {:?} must both be [T, B, H, W]", path.display(), left.shape(), right.shape());
-            }
-            if let Some(t) = &t_us {
-                if t.len() != left.shape()[0] {
-                    bail!("{}: t_us has {} entries for {} frames", path.display(), t.len(), left.shape()[0]);
-                }
-            }
-            Source::Voxels { left, right, t_us, next: 0 }
-        }
-    })
+/// A voxel-grid sequence: `.npy` [T, 2, B, H, W] or `.safetensors` (`voxel_left`, `voxel_right`),
+/// read frame by frame; its grids must be the model's (sensor or padded size).
+fn voxel_source(path: &Path, spec: tes_model::RunSpec) -> Result<Source> {
+    let seq = tes_events::sequence::VoxelSequence::open(path)?;
+    let (b, h, w) = seq.grid_shape();
+    let (size, bins) = (spec.input, spec.bins);
+    let (hs, ws, hp, wp) = (size.height as usize, size.width as usize, size.padded_height as usize, size.padded_width as usize);
+    if b != bins {
+        bail!("{}: the voxel grids have {b} time bins, the model takes {bins}", path.display());
+    }
+    if !((h, w) == (hs, ws) || (h, w) == (hp, wp)) {
+        bail!("{}: voxel grids of {h}x{w}, expected shape [{bins}, {hs}, {ws}] (sensor) or [{bins}, {hp}, {wp}] (padded)", path.display());
+    }
+    Ok(Source::Voxels(seq))
 }
 
 /// A `.npy` (format 1.0) of a little-endian f32 array.
@@ -305,43 +263,7 @@ pub(crate) fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]
     Ok(())
 }
 
-/// A staging directory beside `out`, renamed to `out` by `commit`, removed if dropped first.
-pub struct Staging {
-    pub dir: PathBuf,
-    out: PathBuf,
-    done: bool,
-}
-
-impl Staging {
-    pub fn new(out: &Path) -> Result<Staging> {
-        if out.exists() {
-            bail!("{} already exists; choose another --out or remove it", out.display());
-        }
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-        let name = out.file_name().ok_or_else(|| anyhow!("{} is not a directory path", out.display()))?;
-        let dir = parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id()));
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir)?;
-        }
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        Ok(Staging { dir, out: out.to_path_buf(), done: false })
-    }
-
-    pub fn commit(mut self) -> Result<()> {
-        std::fs::rename(&self.dir, &self.out).with_context(|| format!("renaming into {}", self.out.display()))?;
-        self.done = true;
-        Ok(())
-    }
-}
-
-impl Drop for Staging {
-    fn drop(&mut self) {
-        if !self.done {
-            let _ = std::fs::remove_dir_all(&self.dir);
-        }
-    }
-}
+pub use tes_staging::Staging;
 
 pub fn model_options(mode: Mode, threads: usize, ort_lib: &Option<PathBuf>) -> ModelOptions {
     ModelOptions { mode, intra_threads: threads.max(1), ort_library: ort_lib.clone(), ..Default::default() }
@@ -366,16 +288,20 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     }
     let (backend, ort_lib) = choose_backend(args.backend, args.ort_lib.as_deref())?;
-    let model = Model::load(&args.package, backend, &model_options(args.mode, args.threads, &ort_lib))
-        .with_context(|| format!("loading {}", args.package.display()))?;
-    let (mut source, tests) = open_source(&args, &model)?;
+    // The package and the input are checked before the (slow) compile.
+    let loading = || format!("loading {}", args.package.display());
+    let pkg = tes_model::Package::load(&args.package).with_context(loading)?;
+    let spec = tes_model::check_runnable(&pkg).with_context(loading)?;
+    let (mut source, tests) = open_source(&args, spec)?;
     let staging = Staging::new(&args.out)?;
+    let model = Model::from_package(&pkg, backend, &model_options(args.mode, args.threads, &ort_lib)).with_context(loading)?;
     let mut submission = match (&args.dsec_submission, &tests) {
         (Some(p), Some(_)) => Some(tes_events::submission::SubmissionWriter::create(p)?),
         _ => None,
     };
     for sub in ["disparity"].into_iter().chain(args.color.then_some("color")).chain(args.npy.then_some("npy")) {
-        std::fs::create_dir_all(staging.dir.join(sub))?;
+        let _hold = staging.hold();
+        std::fs::create_dir_all(staging.dir().join(sub))?;
     }
     let max_disp = model.config().get("max_disp").and_then(|v| v.as_f64()).unwrap_or(192.0) as f32;
     let bar = match source.len() {
@@ -386,27 +312,28 @@ pub fn run(args: RunArgs) -> Result<()> {
         indicatif::ProgressStyle::with_template("{spinner} {bar:40} {pos}/{len} frames {per_sec} eta {eta} {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let mut stream = model.stream();
+    let mut stream = model.try_stream()?;
     let mut timestamps = String::new();
     let mut names = std::collections::HashSet::new();
     let mut i = 0usize;
     while let Some(frame) = source.next().with_context(|| format!("reading frame {i}"))? {
         let disp = step(&mut stream, &frame).with_context(|| format!("frame {i}"))?;
+        let _hold = staging.hold();
         let (h, w) = disp.dim();
         let values = disp.as_slice().ok_or_else(|| anyhow!("frame {i}: disparity not in standard layout"))?;
         // DSEC frames keep the dataset's name (their ground truth's), others their index.
         let file = frame.name.clone().unwrap_or_else(|| format!("{i:06}"));
         tes_events::png_io::write_u16_png(
-            &staging.dir.join("disparity").join(format!("{file}.png")),
+            &staging.dir().join("disparity").join(format!("{file}.png")),
             h,
             w,
             &tes_events::png_io::disparity_to_u16(values),
         )?;
         if args.color {
-            write_color_png(&staging.dir.join("color").join(format!("{file}.png")), &disp, max_disp)?;
+            write_color_png(&staging.dir().join("color").join(format!("{file}.png")), &disp, max_disp)?;
         }
         if args.npy {
-            write_npy(&staging.dir.join("npy").join(format!("{file}.npy")), &[h, w], values)?;
+            write_npy(&staging.dir().join("npy").join(format!("{file}.npy")), &[h, w], values)?;
         }
         if let (Some(sub), Some((name, _)), Some(fi)) = (submission.as_mut(), &tests, frame.file_index) {
             sub.write(name, fi, values, h, w)?;
@@ -429,7 +356,10 @@ pub fn run(args: RunArgs) -> Result<()> {
     if i == 0 {
         bail!("the input has no frames (for events: no window where both cameras have data)");
     }
-    std::fs::write(staging.dir.join("frames.txt"), timestamps)?;
+    {
+        let _hold = staging.hold();
+        std::fs::write(staging.dir().join("frames.txt"), timestamps)?;
+    }
     // The submission is checked before `out` appears, so a failed check leaves neither.
     let report = match (submission, &tests) {
         (Some(sub), Some((_, set))) => Some(sub.finish(set)?),
@@ -439,7 +369,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         if let (Some(_), Some(p)) = (&report, &args.dsec_submission) {
             let _ = std::fs::remove_dir_all(p);
         }
-        return Err(e);
+        return Err(e.into());
     }
     eprintln!(
         "wrote {i} frames to {} ({} {}, {} reset(s))",

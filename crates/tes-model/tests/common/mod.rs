@@ -74,3 +74,37 @@ pub fn branches() -> pb::ModelProto {
         vec![f32_init("c", &[1, 3, 1, 1], &[1.0, 2.0, 3.0])],
     )
 }
+
+pub fn i64_init(name: &str, values: &[i64]) -> pb::TensorProto {
+    pb::TensorProto {
+        dims: vec![values.len() as i64],
+        data_type: 7,
+        name: name.into(),
+        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
+/// A tiny TES step graph: voxel grids [1, 2, 4, 6] (sensor 3 x 5 padded to 4 x 6), one state
+/// `prev_f` -> `next_f` through a SpatialWarp, and a `disparity` [1, 4, 6] output.
+pub fn tiny_step() -> pb::ModelProto {
+    let mut m = model(
+        vec![
+            node("Sub", "", "sub", &["voxel_left", "voxel_right"], &["d"]),
+            node("Add", "", "add", &["d", "prev_f"], &["s"]),
+            node("SpatialWarp", "tes", "warp", &["s", "voxel_right"], &["next_f"]),
+            node("ReduceMean", "", "mean", &["next_f", "axes"], &["m"]),
+            node("Squeeze", "", "squeeze", &["m", "axes"], &["disparity"]),
+        ],
+        vec![vi("voxel_left", &[1, 2, 4, 6]), vi("voxel_right", &[1, 2, 4, 6]), vi("prev_f", &[1, 2, 4, 6])],
+        vec![vi("disparity", &[1, 4, 6]), vi("next_f", &[1, 2, 4, 6])],
+        vec![i64_init("axes", &[1])],
+    );
+    let meta = |k: &str, v: &str| pb::StringStringEntryProto { key: k.into(), value: v.into() };
+    m.metadata_props = vec![
+        meta("tes.config", r#"{"max_disp": 8}"#),
+        meta("tes.input", r#"{"height": 3, "width": 5, "padded_height": 4, "padded_width": 6}"#),
+        meta("tes.states", r#"[{"input": "prev_f", "output": "next_f"}]"#),
+    ];
+    m
+}
