@@ -45,7 +45,8 @@ def test_package_records_family_and_representation(pkg):
 
 
 def test_every_backend_and_mode_matches_torch(pkg):
-    r = tes("conformance", pkg, "--json")
+    # Four runs (ort, tract; split, fused) of the 192-disparity network in a debug build: minutes.
+    r = tes("conformance", pkg, "--json", timeout=1800)
     try:
         report = json.loads(r.stdout)
     except json.JSONDecodeError:
