@@ -30,6 +30,9 @@ class TESConfig:
     feature_warp: bool = True
     cost_warp: bool = True
     entropy_fusion: bool = True
+    # The voxel grid the network is trained on and fed (docs/events.md): "tes" (the TES grid) or
+    # "dsec-official" (the authors' DSEC preprocessing). tes run reads it from the package.
+    representation: str = "tes"
 
     @property
     def disp_levels(self) -> int:
@@ -47,13 +50,21 @@ class TESConfig:
         return dataclasses.replace(self, **changes)
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["representation"] == "tes":
+            del d["representation"]  # absent means "tes": configs written before the key stay equal
+        return d
 
     def validate(self) -> None:
         if self.max_disp % SIZE_MULTIPLE:
             raise ValueError(f"config {self.name}: max_disp {self.max_disp} must be a multiple of {SIZE_MULTIPLE}")
         if self.bins < 1:
             raise ValueError(f"config {self.name}: bins must be >= 1")
+        from .data import REPRESENTATIONS
+
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"config {self.name}: unknown representation {self.representation!r}, "
+                             f"expected one of {sorted(REPRESENTATIONS)}")
         if self.entropy_fusion and not self.cost_warp:
             raise ValueError(f"config {self.name}: entropy_fusion needs cost_warp")
 

@@ -24,6 +24,8 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Run a package over a voxel-grid sequence or event recording: disparity PNGs (x256)
     Run(cmd::run::RunArgs),
+    /// Voxel grids of an event recording, as `tes run` feeds them: a .npy / .safetensors sequence
+    Voxelize(cmd::voxelize::VoxelizeArgs),
     /// Latency per subgraph and custom op, FPS and peak memory; PyTorch and onnxruntime-Python too
     Bench(cmd::bench::BenchArgs),
     /// The package's golden clip through ort and tract, split and fused, against torch
@@ -54,6 +56,7 @@ fn main() -> std::process::ExitCode {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Run(a) => cmd::run::run(a),
+        Command::Voxelize(a) => cmd::voxelize::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Conformance(a) => cmd::conformance::run(a),
         Command::Demo(a) => cmd::demo::run(a),

@@ -201,15 +201,7 @@ impl VoxelGridder {
             }
             st
         });
-        let Stats { n, s, ss } = stats;
-        let (mean, inv_std) = if n == 0 {
-            (0.0, 1.0)
-        } else {
-            let mean = s / n as f64;
-            let var = if n > 1 { ((ss - s * mean) / (n - 1) as f64).max(0.0) } else { 0.0 };
-            let std = var.sqrt();
-            (mean, if std > 0.0 { 1.0 / std } else { 1.0 })
-        };
+        let (mean, inv_std) = stats.mean_inv_std();
         // All-zero chunks are already +0 (sums are never -0): only the others are written.
         let chunks = out.chunks_mut(hw).flat_map(|p| p.chunks_mut(CHUNK)).zip(&self.nonzero_chunks);
         for (o, _) in chunks.filter(|(_, &any)| any) {
@@ -223,13 +215,40 @@ impl VoxelGridder {
 
 /// The normalisation's sums over the non-zero cells.
 #[derive(Debug, Clone, Copy, Default)]
-struct Stats {
+pub(crate) struct Stats {
     n: u64,
     s: f64,
     ss: f64,
 }
 
+/// Normalises `grid` in place over its non-zero cells: sequential sums in order, then
+/// `(v - mean) / std` (unbiased std); one non-zero cell or std 0: mean only. The grids of
+/// [`VoxelGridder`] and `official_voxel` (and voxel.py's `normalise`) share this rule.
+pub(crate) fn normalise_nonzero(grid: &mut [f32]) {
+    let mut st = Stats::default();
+    for chunk in grid.chunks(CHUNK) {
+        st.add_chunk(chunk);
+    }
+    let (mean, inv_std) = st.mean_inv_std();
+    for v in grid.iter_mut().filter(|v| **v != 0.0) {
+        *v = ((*v as f64 - mean) * inv_std) as f32;
+    }
+}
+
 impl Stats {
+    /// `(mean, 1 / std)` of the summed cells, `1 / std` = 1 where the std is 0 or undefined
+    /// (fewer than two cells): then only the mean is subtracted.
+    pub(crate) fn mean_inv_std(&self) -> (f64, f64) {
+        let Stats { n, s, ss } = *self;
+        if n == 0 {
+            return (0.0, 1.0);
+        }
+        let mean = s / n as f64;
+        let var = if n > 1 { ((ss - s * mean) / (n - 1) as f64).max(0.0) } else { 0.0 };
+        let std = var.sqrt();
+        (mean, if std > 0.0 { 1.0 / std } else { 1.0 })
+    }
+
     /// Adds `chunk`'s cells; whether one is non-zero. Most cells are zero, in runs: the caller
     /// skips all-zero chunks, and the others' cells are added without a branch per cell. Adding
     /// a zero leaves a sum's bits unchanged (a sum is never -0 here), so this is voxel.py's

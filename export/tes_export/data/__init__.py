@@ -5,6 +5,10 @@ conformance tests alike. The Rust crate ``tes-events`` implements the same reade
 docs/events.md describes both.
 """
 
+from . import official_voxel
 from .voxel import voxel_grid
 
-__all__ = ["voxel_grid"]
+# The event representations a package can name (``representation`` in its config; absent: tes).
+REPRESENTATIONS = {"tes": voxel_grid, official_voxel.NAME: official_voxel.voxel_grid}
+
+__all__ = ["voxel_grid", "official_voxel", "REPRESENTATIONS"]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .voxel import voxel_grid
+from . import REPRESENTATIONS
 
 HEIGHT, WIDTH = 480, 640  # DSEC's frame
 
@@ -217,7 +217,9 @@ class DsecSequence:
         return dict(t0=t0, t1=t1, left=self.left.window(t0, t1), right=self.right.window(t0, t1), gt=gt,
                     file_index=None if self.file_index is None else int(self.file_index[i]))
 
-    def voxel(self, i: int, bins: int = 15):
+    def voxel(self, i: int, bins: int = 15, representation: str = "tes"):
+        """(left, right) grids of window i in ``representation`` (``tes`` or ``dsec-official``)."""
+        grid = REPRESENTATIONS[representation]
         w = self[i]
-        return tuple(voxel_grid(e["x"], e["y"], e["t"], e["p"], w["t0"], w["t1"], bins, self.height, self.width)
+        return tuple(grid(e["x"], e["y"], e["t"], e["p"], w["t0"], w["t1"], bins, self.height, self.width)
                      for e in (w["left"], w["right"]))

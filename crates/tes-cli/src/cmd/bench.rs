@@ -40,6 +40,10 @@ pub struct BenchArgs {
     /// the repository's .venv, then python3)
     #[arg(long, value_name = "FILE")]
     pub python: Option<PathBuf>,
+    /// Time PyTorch eager only, not onnxruntime-Python (its export of the standard graph at a
+    /// large size takes minutes)
+    #[arg(long)]
+    pub no_onnxruntime_python: bool,
     /// Temporal frames timed in Python (torch eager is slow)
     #[arg(long, default_value_t = 3)]
     pub python_frames: usize,
@@ -174,6 +178,7 @@ fn bench_python(args: &BenchArgs) -> Result<serde_json::Value> {
         .args(["-m", "tes_export.bench", "--package"])
         .arg(&args.package)
         .args(["--frames", &args.python_frames.to_string(), "--first", "2", "--threads", &args.threads.to_string()])
+        .args(if args.no_onnxruntime_python { &["--skip", "onnxruntime"][..] } else { &[][..] })
         .stderr(std::process::Stdio::inherit())
         .output()
         .with_context(|| format!("running {} -m tes_export.bench (--python or TES_PYTHON picks another)", py.display()))?;

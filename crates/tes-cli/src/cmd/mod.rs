@@ -7,3 +7,5 @@ pub mod bench;
 pub mod conformance;
 pub mod demo;
 mod common;
+pub mod protocol;
+pub mod voxelize;
