@@ -25,12 +25,21 @@ pub fn arr(shape: &[usize], data: Vec<f32>) -> Array {
 
 /// Each operator's vector file (`testdata/<op>.safetensors`, graph `single_<op>.onnx`) and its
 /// input names, in order.
-pub const OPS: [(&str, &[&str]); 4] = [
+pub const OPS: [(&str, &[&str]); 5] = [
     ("spatial_warp", &["x", "flow"]),
     ("cost_volume_warp", &["cost", "sf"]),
     ("entropy", &["logits"]),
     ("entropy_fusion", &["cost", "warped_cost", "w"]),
+    ("disparity_regression", &["logits"]),
 ];
+
+/// How far an operator's output may be from the float64 torch reference: 1e-5, except the
+/// disparity of `DisparityRegression` (pixels, up to 4d - 1), which may be 1e-4 px off, the
+/// contract's disparity tolerance: its float32 softmax over up to 48 upsampled logits of
+/// magnitude ~100 rounds to ~1e-5 px.
+pub fn tolerance(op: &str) -> f32 {
+    if op == "disparity_regression" { 1e-4 } else { 1e-5 }
+}
 
 /// Every tensor of `testdata/<name>.safetensors`, keyed by name.
 pub fn load(name: &str) -> BTreeMap<String, Array> {

@@ -133,6 +133,23 @@ def test_entropy_fusion_is_weighted_sum():
     )
 
 
+def test_disparity_regression_hand_cases_and_standard_form():
+    # Flat logits: uniform over D = 4d disparities, mean (D - 1) / 2.
+    assert torch.allclose(ops.disparity_regression(torch.zeros(1, 1, 3, 2, 2)), torch.full((1, 8, 8), 5.5))
+    # One level j far above the others: the upsampled column peaks equally at 4j + 1 and 4j + 2
+    # (7/8 of level j each), so the soft argmin is 4j + 1.5.
+    logits = torch.zeros(1, 1, 4, 2, 3)
+    logits[:, :, 2] = 1e3
+    assert torch.allclose(ops.disparity_regression(logits), torch.full((1, 8, 12), 9.5))
+    # The --ops standard graph's form (exp of the max-shifted logits) is the same function.
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 1, 12, 3, 5, generator=g, dtype=torch.float64) * 20
+    torch.testing.assert_close(ops._disparity_regression_standard(logits), ops.disparity_regression_ref(logits),
+                               atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="1 channel"):
+        ops.disparity_regression(torch.zeros(1, 2, 3, 2, 2))
+
+
 def test_gradcheck_each_op():
     g = torch.Generator().manual_seed(0)
     dt = torch.float64
@@ -289,7 +306,7 @@ def test_tes_export_passes_checker_and_holds_tes_nodes(tes_export_dir):
     onnx.checker.check_model(model)
     tes_nodes = [n.op_type for n in model.graph.node if n.domain == "tes"]
     assert tes_nodes == ["SpatialWarp", "SpatialWarp", "CostVolumeWarp", "Entropy", "SpatialWarp",
-                         "EntropyFusion", "Entropy"]
+                         "EntropyFusion", "Entropy", "DisparityRegression"]
     assert {(o.domain, o.version) for o in model.opset_import} >= {("tes", 1), ("", 20)}
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["tes.ops"] == "tes" and '"max_disp": 48' in meta["tes.config"]

@@ -26,6 +26,7 @@ OPS = {
     "cost_volume_warp": ["cost", "sf"],
     "entropy": ["logits"],
     "entropy_fusion": ["cost", "warped_cost", "w"],
+    "disparity_regression": ["logits"],
 }
 
 
@@ -59,7 +60,9 @@ def test_operator_matches_torch(op):
         (got,) = s.run(["out"], feeds)
         # torch itself, in float64 (its float32 grid_sample round trip alone is ~1e-5 off)
         want = ref(*(torch.from_numpy(feeds[n]).double() for n in OPS[op])).float().numpy()
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5, err_msg=f"{op}/{k}")
+        # the disparity (pixels, up to 47) within the contract's 1e-4 px (custom-ops/testdata.rs)
+        atol = 1e-4 if op == "disparity_regression" else 1e-5
+        np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=f"{op}/{k}")
 
 
 def test_spatial_warp_passes_onnx_gridsample_cases():

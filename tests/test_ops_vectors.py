@@ -25,7 +25,8 @@ def regenerated(tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize(
-    "name", ["spatial_warp", "cost_volume_warp", "entropy", "entropy_fusion", "gridsample", "four_ops"]
+    "name", ["spatial_warp", "cost_volume_warp", "entropy", "entropy_fusion", "disparity_regression", "gridsample",
+             "four_ops"]
 )
 def test_committed_vectors_match_regenerated(regenerated, name):
     committed = load_file(str(TESTDATA / f"{name}.safetensors"))

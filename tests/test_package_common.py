@@ -63,6 +63,7 @@ def torch_custom_ops():
         "CostVolumeWarp": wrap(ops.cost_volume_warp_ref),
         "Entropy": wrap(ops.entropy_ref),
         "EntropyFusion": wrap(ops.entropy_fusion_ref),
+        "DisparityRegression": wrap(ops.disparity_regression_ref),
     }
 
 

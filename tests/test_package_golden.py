@@ -26,10 +26,11 @@ def mvsec_pkg(mvsec_tes_export, tmp_path_factory):
 def test_mvsec_plan_shape(mvsec_pkg):
     m = json.loads((mvsec_pkg / "manifest.json").read_text())
     customs = [s["op_type"] for s in m["plan"] if s["kind"] == "custom"]
-    assert sorted(customs) == sorted(["SpatialWarp"] * 3 + ["CostVolumeWarp", "Entropy", "Entropy", "EntropyFusion"])
-    # Entropy(logits1) -> weights -> EntropyFusion -> hourglass 2 -> Entropy(final) ->
-    # Identity(next_entropy): four custom levels, so five subgraphs (the last one only names
-    # the final entropy `next_entropy`).
+    assert sorted(customs) == sorted(["SpatialWarp"] * 3 + ["CostVolumeWarp", "Entropy", "Entropy", "EntropyFusion",
+                                                            "DisparityRegression"])
+    # Entropy(logits1) -> weights -> EntropyFusion -> hourglass 2 -> Entropy(final) and
+    # DisparityRegression -> Identity(next_entropy, disparity): four custom levels, so five
+    # subgraphs (the last one only names the final entropy `next_entropy` and `disparity`).
     assert sum(s["kind"] == "subgraph" for s in m["plan"]) == 5
     assert {s["input"] for s in m["states"]} == {"prev_feat_left", "prev_feat_right", "prev_cost",
                                                  "prev_entropy", "prev_valid"}

@@ -84,7 +84,7 @@ def test_duplicate_node_and_initializer_names(tmp_path):
 
 
 @pytest.mark.parametrize("op,n_in", [("SpatialWarp", 1), ("SpatialWarp", 3), ("Entropy", 2), ("EntropyFusion", 2),
-                                     ("CostVolumeWarp", 1)])
+                                     ("CostVolumeWarp", 1), ("DisparityRegression", 2)])
 def test_tes_op_with_wrong_arity(tmp_path, op, n_in):
     ins = [f"i{k}" for k in range(n_in)]
     nodes = [helper.make_node(op, ins, ["y"], name="bad", domain="tes")]

@@ -169,7 +169,8 @@ def test_bench_reports_every_step_and_memory(pkg):
         labels = [s["step"] for s in x["steps"]]
         if mode == "split":
             assert [lab for lab in labels if lab.endswith(".onnx")] == subgraphs
-            assert set(x["custom_ops_ms"]) == {"SpatialWarp", "CostVolumeWarp", "Entropy", "EntropyFusion"}
+            assert set(x["custom_ops_ms"]) == {"SpatialWarp", "CostVolumeWarp", "Entropy", "EntropyFusion",
+                                               "DisparityRegression"}
         else:
             assert labels == [manifest["fused_graph"]]
         assert x["temporal_frame"]["mean_ms"] > 0 and x["fps"] > 0 and x["vm_hwm_mib"] > 10

@@ -211,22 +211,11 @@ class FusionWeights(nn.Module):
 
 
 def regress_disparity(logits: torch.Tensor, max_disp: int) -> torch.Tensor:
-    """Trilinear upsampling of [N,1,D/4,H/4,W/4] logits to [N,1,D,H,W], softmax, soft-argmin.
-
-    In the exported graph the soft-argmin ``sum_d d softmax_d(l)`` is written as
-    ``sum_d d e_d / sum_d e_d`` with ``e = exp(l - max_d l)``: the same function, but ONNX Runtime
-    runs a Softmax over a non-last axis as transpose, softmax, transpose (46 % of an MVSEC frame);
-    this form exports to ReduceMax, Exp and ReduceSum. Eager torch keeps ``softmax``, its faster form.
-    """
-    _, _, _, h, w = logits.shape
-    up = F.interpolate(logits, size=(max_disp, 4 * h, 4 * w), mode="trilinear", align_corners=False)
-    # up[:, 0], not squeeze(1): torch exports squeeze as an If on the shape, which tract refuses.
-    up = up[:, 0]
-    disp = torch.arange(max_disp, dtype=up.dtype, device=up.device).view(1, max_disp, 1, 1)
-    if torch.onnx.is_in_onnx_export():
-        e = torch.exp(up - up.amax(dim=1, keepdim=True))
-        return (e * disp).sum(dim=1) / e.sum(dim=1)
-    return (torch.softmax(up, dim=1) * disp).sum(dim=1)
+    """Trilinear upsampling of [N,1,D/4,H/4,W/4] logits to [N,1,D,H,W], softmax, soft-argmin
+    (:func:`ops.disparity_regression_ref`; the exported graph uses :func:`ops.disparity_regression`)."""
+    if logits.shape[2] * 4 != max_disp:
+        raise ValueError(f"regress_disparity: {logits.shape[2]} disparity levels do not upsample to max_disp {max_disp}")
+    return ops.disparity_regression_ref(logits)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,7 +368,7 @@ class TESNet(nn.Module):
         final_cost = tag(final_cost, "next_cost")
         logits_final = tag(self.head2(final_cost), "logits_final")
         final_entropy = ops.entropy(logits_final, "next_entropy")
-        disparity = tag(regress_disparity(logits_final, cfg.max_disp), "disparity")
+        disparity = ops.disparity_regression(logits_final, "disparity")
 
         new_state = State(fused_l, fused_r, final_cost, final_entropy, torch.ones_like(state.valid))
         aux = {"flow": sf}

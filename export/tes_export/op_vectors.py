@@ -1,10 +1,10 @@
-"""Conformance vectors and benchmark graphs for the Rust kernels of the four ``tes`` operators.
+"""Conformance vectors and benchmark graphs for the Rust kernels of the five ``tes`` operators.
 
 ``python -m tes_export.op_vectors --out DIR [--bench]`` writes, into a temporary directory that is
 then renamed to ``DIR``:
 
 - ``spatial_warp.safetensors``, ``cost_volume_warp.safetensors``, ``entropy.safetensors``,
-  ``entropy_fusion.safetensors``: for each case ``K``, the inputs ``K/<input>`` and the torch
+  ``entropy_fusion.safetensors``, ``disparity_regression.safetensors``: for each case ``K``, the inputs ``K/<input>`` and the torch
   reference output ``K/out`` (``ops.*_ref``), small shapes with flows that have fractional and
   out-of-range parts; the reference is evaluated in float64 (see ``_ref64``);
 - ``gridsample.safetensors``: the ONNX backend node tests of ``GridSample`` with SpatialWarp's
@@ -12,7 +12,7 @@ then renamed to ``DIR``:
   has ``K/x`` (the input, zero-padded to a canvas that holds the output grid), ``K/flow`` (the
   grid's pixel coordinates minus the pixel's own) and ``K/expected`` (the case's output, which is
   the top-left ``H_out x W_out`` crop of SpatialWarp's output);
-- ``four_ops.onnx`` and ``four_ops.safetensors``: a graph with all four ``tes`` nodes, exported
+- ``four_ops.onnx`` and ``four_ops.safetensors``: a graph with the four state ``tes`` nodes, exported
   through ``ops`` (``export_mode("tes")``), its inputs and its torch outputs;
 - ``single_{op}.onnx``: one ``tes`` node with dynamic dimensions (the per-case vectors go through
   each runtime with it); ``bad_*.onnx``: graphs each runtime must refuse with an error (a double
@@ -122,6 +122,18 @@ def kernel_vectors() -> dict[str, dict[str, np.ndarray]]:
         ef[f"{name}/out"] = _ref64(ops.entropy_fusion_ref, cost, warped, wts)
     files["entropy_fusion"] = ef
 
+    # A generator of its own, so that adding this operator left the other files' vectors as they were.
+    gen = torch.Generator().manual_seed(SEED + 2)
+    dr: dict[str, torch.Tensor] = {}
+    for name, shape, scale in [
+        ("small", (1, 1, 3, 4, 5), 2.0),
+        ("batch", (2, 1, 6, 3, 4), 5.0),
+        ("peaked", (1, 1, 12, 2, 9), 30.0),
+    ]:
+        logits = torch.randn(shape, generator=gen) * scale
+        dr[f"{name}/logits"], dr[f"{name}/out"] = logits, _ref64(ops.disparity_regression_ref, logits)
+    files["disparity_regression"] = dr
+
     return {k: {n: t.contiguous().numpy() for n, t in v.items()} for k, v in files.items()}
 
 
@@ -181,6 +193,7 @@ SINGLE_OPS = {
     "CostVolumeWarp": ("cost_volume_warp", [("cost", 5), ("sf", 4)], 5),
     "Entropy": ("entropy", [("logits", 5)], 4),
     "EntropyFusion": ("entropy_fusion", [("cost", 5), ("warped_cost", 5), ("w", 4)], 5),
+    "DisparityRegression": ("disparity_regression", [("logits", 5)], 3),
 }
 # Symbolic dimensions shared across inputs (tract unifies them); sizes the op fixes (2, 4, 1)
 # stay symbols too, so that a wrong size reaches the kernel's own check in ONNX Runtime.
@@ -279,6 +292,7 @@ def bench_shapes(config_name: str) -> dict[str, dict[str, tuple[int, ...]]]:
         "cost_volume_warp": {"cost": (1, cc, d, h, w), "sf": (1, 4, h, w)},
         "entropy": {"logits": (1, 1, d, h, w)},
         "entropy_fusion": {"cost": (1, cc, d, h, w), "warped_cost": (1, cc, d, h, w), "w": (1, 2, h, w)},
+        "disparity_regression": {"logits": (1, 1, d, h, w)},
     }
 
 
@@ -288,6 +302,7 @@ def write_bench_graphs(out: Path) -> None:
         "cost_volume_warp": ops.cost_volume_warp,
         "entropy": ops.entropy,
         "entropy_fusion": ops.entropy_fusion,
+        "disparity_regression": ops.disparity_regression,
     }
     out.mkdir(parents=True, exist_ok=True)
     index = {}

@@ -1,4 +1,4 @@
-"""The four `tes` operators: torch reference implementations and their ONNX export.
+"""The five `tes` operators: torch reference implementations and their ONNX export.
 
 Each operator is written once, here, with the exact semantics of docs/spec.md (section 2, "The
 operators"). They are differentiable (training uses them directly). During `torch.onnx.export`
@@ -12,6 +12,9 @@ Paper equations:
                       Eq. (3)   W_c(C, f)(c,d,h,w) = C(c, d + dd, h + dyL, w + dxL)
     entropy           Eq. (4)   E(h,w) = -sum_d p log p,  p = softmax_d(P)
     entropy_fusion    Sec. 3.3  w0 * C_t + w1 * warped C_{t-1}
+    disparity_regression  Sec. 3.1 "Disparity Regression", Table B1 Output2: trilinear
+                      upsampling of the final logits by 4, softmax over disparity, soft argmin
+                      (Kendall et al.): disp(h,w) = sum_d d softmax_d(up(P))(d,h,w)
 """
 
 from __future__ import annotations
@@ -159,6 +162,38 @@ def entropy_fusion_ref(cost: torch.Tensor, warped_cost: torch.Tensor, w: torch.T
     return w[:, 0:1].unsqueeze(2) * cost + w[:, 1:2].unsqueeze(2) * warped_cost
 
 
+def disparity_regression_ref(logits: torch.Tensor) -> torch.Tensor:
+    """Sec. 3.1 (disparity regression), Table B1 Output2: ``logits[N,1,d,h,w]`` -> ``[N,4h,4w]``.
+
+    The logits are upsampled trilinearly (``align_corners=False``) to ``[N,1,4d,4h,4w]`` (D = 4d
+    is the maximum disparity), turned into a probability over the disparity axis with softmax,
+    and regressed with the soft argmin ``sum_d d p_d`` (pixels of the full-resolution image).
+    """
+    _check_rank("DisparityRegression", "logits", logits, 5)
+    if logits.shape[1] != 1:
+        raise ValueError(f"DisparityRegression: logits must have 1 channel, got {logits.shape[1]}")
+    _, _, d, h, w = logits.shape
+    up = F.interpolate(logits, size=(4 * d, 4 * h, 4 * w), mode="trilinear", align_corners=False)[:, 0]
+    disp = torch.arange(4 * d, dtype=up.dtype, device=up.device).view(1, 4 * d, 1, 1)
+    return (torch.softmax(up, dim=1) * disp).sum(dim=1)
+
+
+def _disparity_regression_standard(logits: torch.Tensor) -> torch.Tensor:
+    """:func:`disparity_regression_ref` as the ``--ops standard`` graph computes it.
+
+    The soft argmin is written as ``sum_d d e_d / sum_d e_d`` with ``e = exp(l - max_d l)``: the
+    same function, but ONNX Runtime runs a Softmax over a non-last axis as transpose, softmax,
+    transpose (46 % of an MVSEC frame); this form exports to ReduceMax, Exp and ReduceSum.
+    """
+    _, _, d, h, w = logits.shape
+    up = F.interpolate(logits, size=(4 * d, 4 * h, 4 * w), mode="trilinear", align_corners=False)
+    # up[:, 0], not squeeze(1): torch exports squeeze as an If on the shape, which tract refuses.
+    up = up[:, 0]
+    disp = torch.arange(4 * d, dtype=up.dtype, device=up.device).view(1, 4 * d, 1, 1)
+    e = torch.exp(up - up.amax(dim=1, keepdim=True))
+    return (e * disp).sum(dim=1) / e.sum(dim=1)
+
+
 def _check_rank(op: str, name: str, t: torch.Tensor, rank: int) -> None:
     if t.dim() != rank:
         raise ValueError(f"{op}: {name} must have rank {rank}, got shape {list(t.shape)}")
@@ -250,7 +285,12 @@ def _emit(g, op_type: str, lower, tag: str, shape, *inputs):
     shape = list(shape)
     if _EXPORT_MODE == "tes":
         y = g.op(f"{TES_DOMAIN}::{op_type}", *inputs)
-        sizes = shape[:2] + shape[3:] if op_type == "Entropy" else shape
+        if op_type == "Entropy":
+            sizes = shape[:2] + shape[3:]
+        elif op_type == "DisparityRegression":
+            sizes = [shape[0], 4 * shape[3], 4 * shape[4]]
+        else:
+            sizes = shape
         # The exporter cannot infer a custom node's type; downstream symbolics need it.
         y.setType(torch._C.TensorType.create_from_tensor(torch.zeros(sizes)))
     else:
@@ -306,6 +346,17 @@ class _EntropyFusion(torch.autograd.Function):
         return _emit(g, "EntropyFusion", _lower_entropy_fusion, tag, shape, cost, warped_cost, w)
 
 
+class _DisparityRegression(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, logits, tag, shape):
+        return disparity_regression_ref(logits)
+
+    @staticmethod
+    def symbolic(g, logits, tag, shape):
+        # Only ``--ops tes`` reaches this: the standard form is traced from torch code instead.
+        return _emit(g, "DisparityRegression", None, tag, shape, logits)
+
+
 class _Tag(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, tag):
@@ -349,6 +400,20 @@ def entropy_fusion(
     if _exporting():
         return _EntropyFusion.apply(cost, warped_cost, w, tag, tuple(cost.shape))
     return _record(tag, entropy_fusion_ref(cost, warped_cost, w))
+
+
+def disparity_regression(logits: torch.Tensor, tag: str = "disparity") -> torch.Tensor:
+    """Sec. 3.1 disparity regression. See :func:`disparity_regression_ref`.
+
+    ``--ops tes`` exports one ``DisparityRegression`` node (the kernel computes each pixel's
+    upsampled logits on the fly, never the ``[N,4d,4h,4w]`` volume); ``--ops standard`` exports
+    Resize, ReduceMax, Exp and ReduceSum (:func:`_disparity_regression_standard`).
+    """
+    if _exporting():
+        if _EXPORT_MODE == "tes":
+            return _DisparityRegression.apply(logits, tag, tuple(logits.shape))
+        return _Tag.apply(_disparity_regression_standard(logits), tag)
+    return _record(tag, disparity_regression_ref(logits))
 
 
 def tag(x: torch.Tensor, name: str) -> torch.Tensor:

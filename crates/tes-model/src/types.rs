@@ -97,7 +97,20 @@ pub fn tes_output_type(op_type: &str, inputs: &[Option<&TypeInfo>]) -> Option<Ty
                 (s.len() == 5).then(|| vec![s[0].clone(), s[1].clone(), s[3].clone(), s[4].clone()])
             }),
         }),
+        // DisparityRegression: [N,1,d,h,w] -> [N,4h,4w] (full-resolution disparity).
+        "DisparityRegression" => Some(TypeInfo {
+            elem_type: first.elem_type,
+            shape: first.shape.as_ref().and_then(|s| (s.len() == 5).then(|| vec![s[0].clone(), times4(&s[3]), times4(&s[4])])),
+        }),
         _ => None,
+    }
+}
+
+/// A dimension four times as large (a symbolic one becomes unknown, `?`).
+fn times4(d: &Dim) -> Dim {
+    match d {
+        Dim::Fixed(v) if *v >= 0 => v.checked_mul(4).map_or(Dim::Symbolic("?".into()), Dim::Fixed),
+        _ => Dim::Symbolic("?".into()),
     }
 }
 

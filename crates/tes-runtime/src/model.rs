@@ -159,6 +159,7 @@ pub(crate) enum CustomOp {
     CostVolumeWarp,
     Entropy,
     EntropyFusion,
+    DisparityRegression,
 }
 
 impl CustomOp {
@@ -168,6 +169,7 @@ impl CustomOp {
             "CostVolumeWarp" => CustomOp::CostVolumeWarp,
             "Entropy" => CustomOp::Entropy,
             "EntropyFusion" => CustomOp::EntropyFusion,
+            "DisparityRegression" => CustomOp::DisparityRegression,
             _ => return None,
         })
     }
@@ -177,14 +179,11 @@ impl CustomOp {
             CustomOp::CostVolumeWarp => "CostVolumeWarp",
             CustomOp::Entropy => "Entropy",
             CustomOp::EntropyFusion => "EntropyFusion",
+            CustomOp::DisparityRegression => "DisparityRegression",
         }
     }
     fn arity(self) -> usize {
-        match self {
-            CustomOp::SpatialWarp | CustomOp::CostVolumeWarp => 2,
-            CustomOp::Entropy => 1,
-            CustomOp::EntropyFusion => 3,
-        }
+        tes_kernels::shapes::operator(self.name()).map_or(0, |op| op.arity())
     }
 }
 

@@ -371,5 +371,12 @@ fn run_kernel(op: CustomOp, ins: &[&ArrayD<f32>]) -> std::result::Result<ArrayD<
             tes_kernels::entropy_fusion(slice(ins[0]), slice(ins[1]), shape, slice(ins[2]), out.as_slice_mut().expect("fresh"))?;
             Ok(out)
         }
+        CustomOp::DisparityRegression => {
+            arity(1)?;
+            let shape = shapes::disparity_regression(&dims(ins[0]))?;
+            let mut out = ArrayD::zeros(IxDyn(&shapes::disparity_regression_output(shape)));
+            tes_kernels::disparity_regression(slice(ins[0]), shape, out.as_slice_mut().expect("fresh"))?;
+            Ok(out)
+        }
     }
 }

@@ -9,7 +9,7 @@ const BLOCK: usize = 256;
 /// Logits further than this below the column maximum have `p < e^-88`, i.e. `p log p` below
 /// f32 resolution of any entropy; clamping there keeps `-inf` logits (`p = 0`, `0 log 0 = 0`) and
 /// overflowing differences finite.
-const Z_MIN: f32 = -88.0;
+pub(crate) const Z_MIN: f32 = -88.0;
 
 /// Entropy map (paper Eq. 4): `E(n,h,w) = -Σ_d p_d log p_d` with `p = softmax_d(logits(n,0,·,h,w))`.
 ///
@@ -201,6 +201,29 @@ fn exp_le0_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     _mm512_scalef_ps(p, k)
 }
 
+/// [`exp_le0`] on eight lanes (AVX2 and FMA, for `DisparityRegression`): the same reduction and
+/// polynomial, `2^k` built in the exponent bits. `x` in `[-88, 0]` or NaN (NaN gives NaN).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn exp_le0_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let c = _mm256_set1_ps;
+    let round = c(ROUND);
+    let kr = _mm256_fmadd_ps(x, c(std::f32::consts::LOG2_E), round);
+    let k = _mm256_sub_ps(kr, round);
+    // k is in the low mantissa bits of kr (as in the scalar path).
+    let ki = _mm256_sub_epi32(_mm256_castps_si256(kr), _mm256_set1_epi32(ROUND.to_bits() as i32));
+    let r = _mm256_fnmadd_ps(k, c(LN2_LO), _mm256_fnmadd_ps(k, c(LN2_HI), x));
+    let mut p = c(EXP_POLY[0]);
+    for &coef in &EXP_POLY[1..] {
+        p = _mm256_fmadd_ps(p, r, c(coef));
+    }
+    let p = _mm256_add_ps(_mm256_fmadd_ps(_mm256_mul_ps(p, r), r, r), c(1.0));
+    // k >= -127 for x >= -88: the biased exponent is in [0, 127] (0: a scale of 0).
+    let biased = _mm256_max_epi32(_mm256_add_epi32(ki, _mm256_set1_epi32(127)), _mm256_setzero_si256());
+    _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(biased)))
+}
+
 /// Adding 1.5 * 2^23 rounds to an integer, which then sits in the low mantissa bits.
 const ROUND: f32 = 12_582_912.0;
 /// ln 2 in two parts (Cephes), so that `k ln 2` is exact enough for the reduction.
@@ -214,7 +237,7 @@ const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_
 /// `e^x` for `x` in `[-88, 0]` (or NaN, which gives NaN), to about 1 ulp: Cephes' `expf`
 /// range reduction and polynomial, written branch-free so the loop above vectorises.
 #[inline(always)]
-fn exp_le0(x: f32) -> f32 {
+pub(crate) fn exp_le0(x: f32) -> f32 {
     let kr = x * std::f32::consts::LOG2_E + ROUND;
     let k = kr - ROUND;
     let ki = (kr.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
@@ -286,6 +309,29 @@ mod tests {
             }
         }
         assert!(lanes(&ln, [f32::NAN; 16])[0].is_nan() && lanes(&exp, [f32::NAN; 16])[0].is_nan());
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_exp_is_accurate() {
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        use std::arch::x86_64::*;
+        for i in 0..800 {
+            let x: [f32; 8] = std::array::from_fn(|j| -88.0 * ((i * 8 + j) as f32 / 6400.0));
+            let mut e = [0.0f32; 8];
+            // SAFETY: AVX2 and FMA are present; `x` and `e` hold 8 values.
+            unsafe { _mm256_storeu_ps(e.as_mut_ptr(), exp_le0_avx2(_mm256_loadu_ps(x.as_ptr()))) };
+            for (x, e) in x.iter().zip(e) {
+                let want = (*x as f64).exp();
+                assert!((e as f64 - want).abs() <= 4e-7 * want + 1e-38, "exp {x}: {e} vs {want}");
+            }
+        }
+        let mut e = [0.0f32; 8];
+        // SAFETY: as above.
+        unsafe { _mm256_storeu_ps(e.as_mut_ptr(), exp_le0_avx2(_mm256_set1_ps(f32::NAN))) };
+        assert!(e.iter().all(|v| v.is_nan()));
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! Rust kernels of the four TES operators (domain `tes`, version 1).
+//! Rust kernels of the five TES operators (domain `tes`, version 1).
 //!
 //! The semantics are those of `docs/spec.md` (section 2); each kernel's doc comment
 //! gives the paper equation it implements (Cho, Kang, Yoon, ECCV 2024, "Temporal Event Stereo
@@ -10,6 +10,10 @@
 //! | [`cost_volume_warp`] | Eq. 2-3, disparity flow and cost-volume warping W_c | `cost [N,C,D,H,W]`, `sf [N,4,H,W]` -> `[N,C,D,H,W]` |
 //! | [`entropy`] | Eq. 4, entropy map | `logits [N,1,D,H,W]` -> `[N,1,H,W]` |
 //! | [`entropy_fusion`] | Sec. 3.3, weighted sum of the cost volumes | `cost`, `warped_cost [N,C,D,H,W]`, `w [N,2,H,W]` -> `[N,C,D,H,W]` |
+//! | [`disparity_regression`] | Sec. 3.1 / Table B1 Output2, trilinear upsampling by 4 and soft argmin | `logits [N,1,d,h,w]` -> `[N,4h,4w]` |
+//!
+//! [`shapes::OPERATORS`] lists each operator's name and inputs; the model checker, the
+//! runtime and the adapters read it.
 //!
 //! Every kernel takes plain row-major `f32` slices plus the shape of its first input, checks
 //! every length against that shape ([`KernelError`] on a mismatch, never a panic), and writes
@@ -38,8 +42,11 @@
 //! * [`entropy`] is finite for any finite logits (log-softmax with the maximum subtracted);
 //!   a NaN or infinite logit in a pixel's column makes that pixel's entropy NaN.
 //! * [`entropy_fusion`] is plain IEEE arithmetic: NaN or infinity in an input propagates.
+//! * [`disparity_regression`] is finite for any finite logits (the column maximum is
+//!   subtracted); a NaN or `+inf` logit a pixel reads makes its disparity NaN.
 
 mod cost_volume_warp;
+mod disparity_regression;
 mod entropy;
 mod entropy_fusion;
 mod error;
@@ -49,6 +56,7 @@ pub mod shapes;
 mod spatial_warp;
 
 pub use cost_volume_warp::cost_volume_warp;
+pub use disparity_regression::disparity_regression;
 pub use entropy::entropy;
 pub use entropy_fusion::entropy_fusion;
 pub use error::KernelError;

@@ -1,4 +1,5 @@
-//! Each kernel against the torch reference (`export/tes_export/ops.py`), within 1e-5, and
+//! Each kernel against the torch reference (`export/tes_export/ops.py`), within 1e-5 (the
+//! disparity within 1e-4 px: `testdata::tolerance`), and
 //! SpatialWarp against the ONNX backend GridSample cases with its semantics.
 
 #[path = "../../testdata.rs"]
@@ -47,6 +48,18 @@ fn entropy_matches_torch() {
         let mut out = vec![f32::NAN; want.data.len()];
         tes_kernels::entropy(&logits.data, arr5(&logits.shape), &mut out).unwrap();
         assert_close(&out, &want.data, 1e-5, &format!("entropy/{k}"));
+    }
+}
+
+#[test]
+fn disparity_regression_matches_torch() {
+    let v = load("disparity_regression");
+    assert!(cases(&v).len() >= 3);
+    for k in cases(&v) {
+        let (logits, want) = (&v[&format!("{k}/logits")], &v[&format!("{k}/out")]);
+        let mut out = vec![f32::NAN; want.data.len()];
+        tes_kernels::disparity_regression(&logits.data, arr5(&logits.shape), &mut out).unwrap();
+        assert_close(&out, &want.data, testdata::tolerance("disparity_regression"), &format!("disparity_regression/{k}"));
     }
 }
 

@@ -1,4 +1,4 @@
-//! Benchmark of the four tes kernels at the MVSEC and DSEC state shapes, against the machine's
+//! Benchmark of the five tes kernels at the MVSEC and DSEC state shapes, against the machine's
 //! memory bandwidth (a copy loop, measured in the same run) and against the same operator lowered
 //! to standard ONNX ops (`--ops standard`, `export/tes_export/ops.py`) run in ONNX Runtime.
 //! The warps run twice: on smooth flows like the network's and on random ones (worst case).
@@ -19,7 +19,7 @@ use ort::value::{TensorRef, ValueType};
 use rayon::prelude::*;
 
 const CONFIGS: [&str; 2] = ["mvsec", "dsec"];
-const OPS: [&str; 4] = ["spatial_warp", "cost_volume_warp", "entropy", "entropy_fusion"];
+const OPS: [&str; 5] = ["spatial_warp", "cost_volume_warp", "entropy", "entropy_fusion", "disparity_regression"];
 
 fn median(mut f: impl FnMut(), budget: Duration, min_runs: usize) -> Duration {
     f(); // warm-up: page faults, caches, lazy ORT allocations
@@ -119,6 +119,7 @@ fn run_kernel(op: &str, inputs: &[(Vec<usize>, Vec<f32>)], out: &mut [f32]) {
         "cost_volume_warp" => tes_kernels::cost_volume_warp(s(0), inputs[0].0[..].try_into().unwrap(), s(1), out),
         "entropy" => tes_kernels::entropy(s(0), inputs[0].0[..].try_into().unwrap(), out),
         "entropy_fusion" => tes_kernels::entropy_fusion(s(0), s(1), inputs[0].0[..].try_into().unwrap(), s(2), out),
+        "disparity_regression" => tes_kernels::disparity_regression(s(0), inputs[0].0[..].try_into().unwrap(), out),
         _ => unreachable!(),
     };
     r.expect("kernel");
@@ -189,6 +190,8 @@ fn main() {
                 .collect();
             let out_len = match op {
                 "entropy" => inputs[0].0.iter().product::<usize>() / inputs[0].0[2],
+                // [N, 4h, 4w] from [N, 1, d, h, w]
+                "disparity_regression" => 16 * inputs[0].0.iter().product::<usize>() / inputs[0].0[2],
                 _ => inputs[0].1.len(),
             };
             let mut out = vec![0.0f32; out_len];

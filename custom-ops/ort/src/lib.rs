@@ -35,14 +35,19 @@ pub const DOMAIN: &str = "tes";
 /// since-version rule, as ONNX Runtime applies it to a model's opset import) valid in later ones.
 pub const DOMAIN_VERSION: RangeInclusive<u32> = 1..=u32::MAX;
 
-/// The `tes` operator domain with `SpatialWarp`, `CostVolumeWarp`, `Entropy` and
-/// `EntropyFusion`.
+/// The `tes` operator domain with `SpatialWarp`, `CostVolumeWarp`, `Entropy`, `EntropyFusion`
+/// and `DisparityRegression`.
 ///
 /// Crate-private: a session gets it through [`commit_with_operators`], which guards ONNX
 /// Runtime's registration race; the Python-onnxruntime library (`custom-ops/pylib`, which
 /// compiles this file as a module) hands it to Python's session options.
 pub(crate) fn operator_domain() -> ort::Result<OperatorDomain> {
-    OperatorDomain::new(DOMAIN)?.add(SpatialWarp)?.add(CostVolumeWarp)?.add(Entropy)?.add(EntropyFusion)
+    OperatorDomain::new(DOMAIN)?
+        .add(SpatialWarp)?
+        .add(CostVolumeWarp)?
+        .add(Entropy)?
+        .add(EntropyFusion)?
+        .add(DisparityRegression)
 }
 
 /// Set once a session with the `tes` domain has been created in this process; its mutex
@@ -281,5 +286,34 @@ impl Operator for EntropyFusion {
         let same: Vec<_> = (0..5).map(|a| (0, a, 1, a)).chain([(0, 0, 2, 0), (0, 3, 2, 2), (0, 4, 2, 3)]).collect();
         check_inferred("EntropyFusion", &[cost.clone(), warped, w], &[5, 5, 4], &same, &[(2, 1, 2)])?;
         set_output(ctx, cost, syms)
+    }
+}
+
+/// `tes::DisparityRegression(logits [N,1,d,h,w]) -> [N,4h,4w]`
+/// ([`tes_kernels::disparity_regression`], Sec. 3.1 / Table B1 Output2).
+pub struct DisparityRegression;
+
+impl Operator for DisparityRegression {
+    tes_signature!("DisparityRegression", 1);
+
+    fn create_kernel<'attr>(&self, _: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+        Ok(Box::new(|ctx: &ComputeContext| {
+            let logits_value = input(ctx, 0, "DisparityRegression")?;
+            let (ls, logits) = logits_value.try_extract_tensor::<f32>()?;
+            let shape = shapes::disparity_regression(ls).map_err(kernel_error)?;
+            with_output(ctx, &shapes::disparity_regression_output(shape), "DisparityRegression", |out| {
+                tes_kernels::disparity_regression(logits, shape, out)
+            })
+        }))
+    }
+
+    fn infer_shape(&self, ctx: &mut ShapeInferenceContext) -> ort::Result<()> {
+        let (logits, syms) = inferred_input(ctx, 0, "DisparityRegression")?;
+        check_inferred("DisparityRegression", std::slice::from_ref(&logits), &[5], &[], &[(0, 1, 1)])?;
+        // 4h and 4w are known where h and w are; their symbols (if any) do not carry over.
+        let times4 = |d: i64| if d >= 0 { d.saturating_mul(4) } else { -1 };
+        let shape = Shape::new([logits[0], times4(logits[3]), times4(logits[4])]);
+        let syms = SymbolicDimensions::new([syms.first().cloned().unwrap_or_default(), Default::default(), Default::default()]);
+        set_output(ctx, shape, syms)
     }
 }

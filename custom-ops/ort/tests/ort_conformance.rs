@@ -34,7 +34,7 @@ fn torch_vectors_through_ort() {
             let got = run(&mut s, &ins, "out").unwrap();
             let want = &v[&format!("{k}/out")];
             assert_eq!(got.shape, want.shape, "{op}/{k}");
-            assert_close(&got.data, &want.data, 1e-5, &format!("ort {op}/{k}"));
+            assert_close(&got.data, &want.data, testdata::tolerance(op), &format!("ort {op}/{k}"));
         }
     }
 }

@@ -24,12 +24,14 @@ pub const DOMAIN: &str = "tes";
 /// Version of the domain in which these ops are defined (models may import a later one).
 pub const DOMAIN_VERSION: i64 = 1;
 
-/// Registers `SpatialWarp`, `CostVolumeWarp`, `Entropy` and `EntropyFusion` (domain `tes`).
+/// Registers `SpatialWarp`, `CostVolumeWarp`, `Entropy`, `EntropyFusion` and
+/// `DisparityRegression` (domain `tes`).
 pub fn register(onnx: &mut tract_onnx::Onnx) {
     onnx.op_register.insert("SpatialWarp", |ctx, node| build(ctx, node, TesOp::SpatialWarp));
     onnx.op_register.insert("CostVolumeWarp", |ctx, node| build(ctx, node, TesOp::CostVolumeWarp));
     onnx.op_register.insert("Entropy", |ctx, node| build(ctx, node, TesOp::Entropy));
     onnx.op_register.insert("EntropyFusion", |ctx, node| build(ctx, node, TesOp::EntropyFusion));
+    onnx.op_register.insert("DisparityRegression", |ctx, node| build(ctx, node, TesOp::DisparityRegression));
 }
 
 fn build(
@@ -57,7 +59,7 @@ fn build(
     Ok((expand(TesExpansion(op)), vec![]))
 }
 
-/// One of the four operators; the same value is the inference expansion and the typed op.
+/// One of the five operators; the same value is the inference expansion and the typed op.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum TesOp {
     /// [`tes_kernels::spatial_warp`] (Eq. 1).
@@ -68,6 +70,8 @@ pub enum TesOp {
     Entropy,
     /// [`tes_kernels::entropy_fusion`] (Sec. 3.3).
     EntropyFusion,
+    /// [`tes_kernels::disparity_regression`] (Sec. 3.1, Table B1 Output2).
+    DisparityRegression,
 }
 
 impl TesOp {
@@ -77,25 +81,27 @@ impl TesOp {
             TesOp::CostVolumeWarp => "CostVolumeWarp",
             TesOp::Entropy => "Entropy",
             TesOp::EntropyFusion => "EntropyFusion",
+            TesOp::DisparityRegression => "DisparityRegression",
         }
+    }
+
+    /// The operator's entry in tes-kernels' table.
+    fn signature(self) -> &'static tes_kernels::shapes::OpSignature {
+        tes_kernels::shapes::operator(self.op_name()).expect("every TesOp is in tes_kernels::shapes::OPERATORS")
     }
 
     fn arity(self) -> usize {
-        match self {
-            TesOp::Entropy => 1,
-            TesOp::SpatialWarp | TesOp::CostVolumeWarp => 2,
-            TesOp::EntropyFusion => 3,
-        }
+        self.signature().arity()
     }
 
-    /// Rank of each input.
-    fn ranks(self) -> &'static [usize] {
-        match self {
-            TesOp::SpatialWarp => &[4, 4],
-            TesOp::CostVolumeWarp => &[5, 4],
-            TesOp::Entropy => &[5],
-            TesOp::EntropyFusion => &[5, 5, 4],
-        }
+    /// Rank of input `i`.
+    fn rank(self, i: usize) -> usize {
+        self.signature().inputs[i].1
+    }
+
+    /// Name of input `i`.
+    fn input_name(self, i: usize) -> &'static str {
+        self.signature().inputs[i].0
     }
 
     /// `(input, axis, input, axis)` pairs that must agree, and `(input, axis, size)` fixed sizes.
@@ -104,7 +110,7 @@ impl TesOp {
         match self {
             TesOp::SpatialWarp => (&[(0, 0, 1, 0), (0, 2, 1, 2), (0, 3, 1, 3)], &[(1, 1, 2)]),
             TesOp::CostVolumeWarp => (&[(0, 0, 1, 0), (0, 3, 1, 2), (0, 4, 1, 3)], &[(1, 1, 4)]),
-            TesOp::Entropy => (&[], &[(0, 1, 1)]),
+            TesOp::Entropy | TesOp::DisparityRegression => (&[], &[(0, 1, 1)]),
             TesOp::EntropyFusion => (
                 &[(0, 0, 1, 0), (0, 1, 1, 1), (0, 2, 1, 2), (0, 3, 1, 3), (0, 4, 1, 4), (0, 0, 2, 0), (0, 3, 2, 2), (0, 4, 2, 3)],
                 &[(2, 1, 2)],
@@ -121,7 +127,7 @@ impl TesOp {
             if t.datum_type() != f32::datum_type() {
                 bail!(tes_kernels::KernelError::DataType {
                     op: self.op_name(),
-                    input: INPUT_NAMES[self as usize][i],
+                    input: self.input_name(i),
                     got: format!("{:?}", t.datum_type()),
                 });
             }
@@ -147,6 +153,12 @@ impl TesOp {
                 tes_kernels::entropy(slices[0], s, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
                 Ok(out)
             }
+            TesOp::DisparityRegression => {
+                let s = tes_kernels::shapes::disparity_regression(&shape(0))?;
+                let mut out = Tensor::zero::<f32>(&tes_kernels::shapes::disparity_regression_output(s))?;
+                tes_kernels::disparity_regression(slices[0], s, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
+                Ok(out)
+            }
             TesOp::EntropyFusion => {
                 let s = tes_kernels::shapes::entropy_fusion(&shape(0), &shape(1), &shape(2))?;
                 let mut out = Tensor::zero::<f32>(&s)?;
@@ -162,9 +174,6 @@ impl TesOp {
         }
     }
 }
-
-const INPUT_NAMES: [&[&str]; 4] =
-    [&["x", "flow"], &["cost", "sf"], &["logits"], &["cost", "warped_cost", "w"]];
 
 /// Inference-time form of a [`TesOp`]: type and shape rules, then wires the typed op.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -184,9 +193,9 @@ impl Expansion for TesExpansion {
         let op = self.0;
         check_input_arity(inputs, op.arity())?;
         check_output_arity(outputs, 1)?;
-        for (input, &rank) in inputs.iter().zip(op.ranks()) {
+        for (i, input) in inputs.iter().enumerate() {
             s.equals(&input.datum_type, f32::datum_type())?;
-            s.equals(&input.rank, rank as i64)?;
+            s.equals(&input.rank, op.rank(i) as i64)?;
         }
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
         let (same, fixed) = op.constraints();
@@ -201,7 +210,7 @@ impl Expansion for TesExpansion {
                     Ok(d) if d != size => bail!(
                         "{}: dimension {ax} of `{}` must be {size}, got {d}",
                         op.op_name(),
-                        INPUT_NAMES[op as usize][i]
+                        op.input_name(i)
                     ),
                     _ => Ok(()),
                 }
@@ -212,6 +221,13 @@ impl Expansion for TesExpansion {
             for (o, i) in [(0, 0), (1, 1), (2, 3), (3, 4)] {
                 s.equals(&outputs[0].shape[o], &inputs[0].shape[i])?;
             }
+        } else if op == TesOp::DisparityRegression {
+            s.equals(&outputs[0].rank, 3)?;
+            s.equals(&outputs[0].shape[0], &inputs[0].shape[0])?;
+            s.given_2(&inputs[0].shape[3], &inputs[0].shape[4], move |s, h, w| {
+                s.equals(&outputs[0].shape[1], h * 4)?;
+                s.equals(&outputs[0].shape[2], w * 4)
+            })?;
         } else {
             s.equals(&outputs[0].shape, &inputs[0].shape)?;
         }
@@ -248,16 +264,17 @@ impl TypedOp for TesOp {
         if inputs.len() != op.arity() {
             bail!(tes_kernels::KernelError::Arity { op: op.op_name(), expected: op.arity(), got: inputs.len() });
         }
-        for (i, (fact, &rank)) in inputs.iter().zip(op.ranks()).enumerate() {
+        for (i, fact) in inputs.iter().enumerate() {
             if fact.datum_type != f32::datum_type() {
                 bail!(tes_kernels::KernelError::DataType {
                     op: op.op_name(),
-                    input: INPUT_NAMES[op as usize][i],
+                    input: op.input_name(i),
                     got: format!("{:?}", fact.datum_type),
                 });
             }
+            let rank = op.rank(i);
             if fact.rank() != rank {
-                bail!("{}: input `{}` must have rank {rank}, got {:?}", op.op_name(), INPUT_NAMES[op as usize][i], fact.shape);
+                bail!("{}: input `{}` must have rank {rank}, got {:?}", op.op_name(), op.input_name(i), fact.shape);
             }
         }
         let (same, fixed) = op.constraints();
@@ -271,19 +288,21 @@ impl TypedOp for TesOp {
                 bail!(
                     "{}: dimension {ax} of `{}` ({da}) must equal dimension {bx} of `{}` ({db})",
                     op.op_name(),
-                    INPUT_NAMES[op as usize][a],
-                    INPUT_NAMES[op as usize][b]
+                    op.input_name(a),
+                    op.input_name(b)
                 );
             }
         }
         for &(i, ax, size) in fixed {
             if inputs[i].shape[ax].to_i64().is_ok_and(|d| d != size) {
-                bail!("{}: dimension {ax} of `{}` must be {size}, got {:?}", op.op_name(), INPUT_NAMES[op as usize][i], inputs[i].shape);
+                bail!("{}: dimension {ax} of `{}` must be {size}, got {:?}", op.op_name(), op.input_name(i), inputs[i].shape);
             }
         }
+        let s = &inputs[0].shape;
         let shape: TVec<TDim> = if op == TesOp::Entropy {
-            let s = &inputs[0].shape;
             tvec![s[0].clone(), s[1].clone(), s[3].clone(), s[4].clone()]
+        } else if op == TesOp::DisparityRegression {
+            tvec![s[0].clone(), s[3].clone() * 4, s[4].clone() * 4]
         } else {
             inputs[0].shape.iter().cloned().collect()
         };

@@ -39,7 +39,7 @@ fn torch_vectors_through_tract() {
             let got = run(&m, &ins).unwrap();
             let want = &v[&format!("{k}/out")];
             assert_eq!(got[0].shape, want.shape, "{op}/{k}");
-            assert_close(&got[0].data, &want.data, 1e-5, &format!("tract {op}/{k}"));
+            assert_close(&got[0].data, &want.data, testdata::tolerance(op), &format!("tract {op}/{k}"));
         }
     }
 }
