@@ -109,3 +109,36 @@ def copy_package(src: Path, dst: Path) -> Path:
 
 __all__ = ["tes", "convert", "golden_voxels", "write_voxel_safetensors", "read_npy_frames", "torch_net",
            "torch_stream", "copy_package", "load_file", "ort_library", "ROOT", "STATES"]
+
+
+def conformance(*args, timeout=900):
+    """`tes conformance ARGS --json`: the process and its parsed report (a test failure, with
+    the output's tail, when it printed no JSON)."""
+    import pytest
+
+    r = tes("conformance", *args, "--json", timeout=timeout)
+    try:
+        report = json.loads(r.stdout)
+    except json.JSONDecodeError:
+        pytest.fail(f"tes conformance printed no JSON (rc {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
+    return r, report
+
+
+def assert_conforms(r, report, frames: int, runs: list[str], named: list[str], disp_tol: float) -> None:
+    """Every run (backend x mode) matched the golden clip over `frames` frames: every named
+    tensor compared on every frame, disparity within `disp_tol` px, no divergence; the runs
+    agree pairwise within the same tolerance."""
+    assert r.returncode == 0 and report["ok"], report["failures"]
+    assert report["frames"] == frames
+    assert [run["label"] for run in report["runs"]] == runs
+    for run in report["runs"]:
+        c = run["vs_golden"]
+        names = {t["name"]: t for t in c["tensors"]}
+        missing = [n for n in named if n not in names]
+        assert not missing, f"{run['label']}: not compared: {missing}"
+        assert all(names[n]["frames"] == frames for n in named), run["label"]
+        assert names["disparity"]["max_abs"] <= disp_tol, (run["label"], names["disparity"])
+        assert c["first_divergence"] is None and not c["missing"]
+    assert len(report["pairwise"]) == len(runs) * (len(runs) - 1) // 2
+    for p in report["pairwise"]:
+        assert p["disparity_max_abs"] <= disp_tol, p

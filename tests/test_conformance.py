@@ -8,7 +8,6 @@ library (ORT_DYLIB_PATH, else the onnxruntime wheel's)."""
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import onnx
@@ -16,7 +15,7 @@ import onnxruntime as ort
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from runtime_helpers import convert, golden_voxels, read_npy_frames, tes, write_voxel_safetensors
+from runtime_helpers import assert_conforms, conformance, convert, golden_voxels, read_npy_frames, tes, write_voxel_safetensors
 
 NAMED = ["feat_left", "feat_right", "flow", "warped_feat_left", "warped_feat_right", "next_feat_left",
          "next_feat_right", "cost_init", "logits1", "entropy", "warped_entropy", "warped_cost",
@@ -30,31 +29,8 @@ def pkg(mvsec_tes_export, tmp_path_factory):
     return convert(mvsec_tes_export, tmp_path_factory.mktemp("conf") / "pkg")
 
 
-def conformance(*args):
-    r = tes("conformance", *args, "--json")
-    try:
-        report = json.loads(r.stdout)
-    except json.JSONDecodeError:
-        pytest.fail(f"tes conformance printed no JSON (rc {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
-    return r, report
-
-
 def test_every_backend_and_mode_matches_torch(pkg):
-    r, report = conformance(pkg)
-    assert r.returncode == 0 and report["ok"], report["failures"]
-    assert report["frames"] == 8
-    assert [run["label"] for run in report["runs"]] == RUNS
-    for run in report["runs"]:
-        c = run["vs_golden"]
-        names = {t["name"]: t for t in c["tensors"]}
-        missing = [n for n in NAMED if n not in names]
-        assert not missing, f"{run['label']}: not compared: {missing}"
-        assert all(names[n]["frames"] == 8 for n in NAMED), run["label"]
-        assert names["disparity"]["max_abs"] <= DISP_TOL, (run["label"], names["disparity"])
-        assert c["first_divergence"] is None and not c["missing"]
-    assert len(report["pairwise"]) == 6
-    for p in report["pairwise"]:
-        assert p["disparity_max_abs"] <= DISP_TOL, p
+    assert_conforms(*conformance(pkg), frames=8, runs=RUNS, named=NAMED, disp_tol=DISP_TOL)
 
 
 def test_corrupted_golden_tensor_is_the_first_divergence(pkg, tmp_path):

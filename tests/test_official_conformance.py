@@ -17,7 +17,7 @@ import pytest
 from safetensors.numpy import load_file
 
 from conftest import OFFICIAL_FRAMES, OFFICIAL_TEST_MAX_DISP
-from runtime_helpers import convert, tes
+from runtime_helpers import assert_conforms, conformance, convert
 
 NAMED = ["feat_left", "feat_right", "flow", "warped_feat_left", "warped_feat_right", "next_feat_left",
          "next_feat_right", "cost_init", "logits_init", "warped_cost", "refined_cost", "logits_final",
@@ -46,24 +46,8 @@ def test_package_records_family_and_representation(pkg):
 
 def test_every_backend_and_mode_matches_torch(pkg):
     # Four runs (ort, tract; split, fused) of the 192-disparity network in a debug build: minutes.
-    r = tes("conformance", pkg, "--json", timeout=1800)
-    try:
-        report = json.loads(r.stdout)
-    except json.JSONDecodeError:
-        pytest.fail(f"tes conformance printed no JSON (rc {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
-    assert r.returncode == 0 and report["ok"], report["failures"]
-    assert report["frames"] == OFFICIAL_FRAMES
-    assert [run["label"] for run in report["runs"]] == RUNS
-    for run in report["runs"]:
-        c = run["vs_golden"]
-        names = {t["name"]: t for t in c["tensors"]}
-        missing = [n for n in NAMED if n not in names]
-        assert not missing, f"{run['label']}: not compared: {missing}"
-        assert all(names[n]["frames"] == OFFICIAL_FRAMES for n in NAMED), run["label"]
-        assert names["disparity"]["max_abs"] <= DISP_TOL, (run["label"], names["disparity"])
-        assert c["first_divergence"] is None and not c["missing"]
-    for p in report["pairwise"]:
-        assert p["disparity_max_abs"] <= DISP_TOL, p
+    r, report = conformance(pkg, timeout=1800)
+    assert_conforms(r, report, frames=OFFICIAL_FRAMES, runs=RUNS, named=NAMED, disp_tol=DISP_TOL)
 
 
 def ort_python_clip(export_dir, golden):

@@ -37,8 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 H, W = 480, 640
 T_OFFSET = 7_000_000_000
 WIN = 50_000
-# Two test sequences (DSEC's rows are 1 s apart), the csvs in a folder as the benchmark ships them.
-SEQUENCES = {"interlaken_00_b": [(T_OFFSET + 260_000, 6), (T_OFFSET + 1_260_000, 26)],
+# Two test sequences, a row each (a 480 x 640 frame costs seconds on 2 cores; several rows of one
+# sequence are tests/test_protocol.py's), the csvs in a folder as the benchmark ships them.
+SEQUENCES = {"interlaken_00_b": [(T_OFFSET + 260_000, 6)],
              "zurich_city_14_c": [(T_OFFSET + 1_000_000, 20)]}
 
 
@@ -77,8 +78,8 @@ def test_official_model_writes_a_checked_submission(official_checkpoint, tmp_pat
     sub, out = tmp_path / "submission", tmp_path / "run"
     r = tes("run", pkg, "--events", test_set, "--test-csv", csvs, "--protocol", "clip:4", "--dsec-submission", sub,
             "--npy", "--out", out, check=True)
-    assert f"DSEC submission {sub}: 2 sequence(s), 3 files, checker passed" in r.stderr, r.stderr
-    assert "of 2 sequence(s)" in r.stderr and "3 reset(s)" in r.stderr, r.stderr  # one zero state per clip
+    assert f"DSEC submission {sub}: 2 sequence(s), 2 files, checker passed" in r.stderr, r.stderr
+    assert "of 2 sequence(s)" in r.stderr and "2 reset(s)" in r.stderr, r.stderr  # one zero state per clip
     assert sorted(p.name for p in sub.iterdir()) == sorted(SEQUENCES)
     r = tes("eval", "--check-submission", sub, "--test-csv", csvs)
     assert r.returncode == 0, r.stdout + r.stderr

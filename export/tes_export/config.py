@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from pathlib import Path
@@ -67,6 +68,22 @@ class TESConfig:
                              f"expected one of {sorted(REPRESENTATIONS)}")
         if self.entropy_fusion and not self.cost_warp:
             raise ValueError(f"config {self.name}: entropy_fusion needs cost_warp")
+
+
+class SizeError(argparse.ArgumentTypeError, ValueError):
+    """A `--size` that is not HxW (argparse reports it as a usage error, callers as ValueError)."""
+
+
+def parse_size(text: str, multiple: int | None = None, example: str = "72x96") -> tuple[int, int]:
+    """`HxW` as (H, W): positive integers, multiples of `multiple` where given (every CLI's --size)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise SizeError(f"size {text!r}: expected HxW, e.g. {example}") from None
+    if h <= 0 or w <= 0 or (multiple and (h % multiple or w % multiple)):
+        rule = f"positive multiples of {multiple}" if multiple else "positive"
+        raise SizeError(f"size {text!r}: both sides must be {rule}")
+    return h, w
 
 
 def pad_to_multiple(n: int, m: int = SIZE_MULTIPLE) -> int:

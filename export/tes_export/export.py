@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 
 from . import official, ops
-from .config import TESConfig, load_config, pad_to_multiple
+from .config import TESConfig, load_config, pad_to_multiple, parse_size
 from .network import STATE_NAMES, State, TESNet, load_weights
 
 OPSET = 20
@@ -76,14 +76,6 @@ class StepGraph(nn.Module):
             prev = self.net.state_from_tuple(state)
         disp, s, aux = self.net.step(voxel_left, voxel_right, prev)
         return (disp, *s.as_tuple(), aux["flow"])
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must be HxW, got {text!r}") from None
-    return h, w
 
 
 def golden_weights(net: TESNet, seed: int) -> None:

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import parse_size
+
 # HDF5 filter id of Blosc, which DSEC's event files use with the ZSTD codec.
 BLOSC_FILTER_ID = 32001
 # Nearest depth a ray may hit, in metres (rays start at the camera centre).
@@ -280,14 +282,14 @@ def _smooth_periodic(noise: np.ndarray, sigma: float) -> np.ndarray:
     return np.real(np.fft.ifft2(np.fft.fft2(noise) * g))
 
 
-def _random_texture(rng: np.random.Generator, size: int) -> np.ndarray:
-    """Log-intensity texture: smooth noise at two scales plus sharp-edged blobs, band-limited."""
-    coarse = _smooth_periodic(rng.standard_normal((size, size)), rng.uniform(4.0, 8.0))
-    fine = _smooth_periodic(rng.standard_normal((size, size)), rng.uniform(1.2, 2.0))
-    tex = 0.9 * coarse / coarse.std() + 0.35 * fine / fine.std()
-    for _ in range(int(rng.integers(15, 40))):
+def add_blobs(tex: np.ndarray, rng: np.random.Generator, count: int, radius: tuple[float, float],
+              aspect_min: float, amplitude: tuple[float, float]) -> None:
+    """Adds `count` sharp-edged blobs (discs or rectangles of random aspect, either sign) to the
+    periodic texture `tex` in place."""
+    size = tex.shape[0]
+    for _ in range(count):
         cx, cy = rng.uniform(0, size, 2)
-        r = rng.uniform(3, 14)
+        r = rng.uniform(*radius)
         # Only the blob's neighbourhood, with wrap-around indices.
         ix = np.arange(int(cx - r) - 1, int(cx + r) + 2)
         iy = np.arange(int(cy - r) - 1, int(cy + r) + 2)
@@ -296,9 +298,16 @@ def _random_texture(rng: np.random.Generator, size: int) -> np.ndarray:
         if rng.random() < 0.5:
             mask = dx * dx + dy * dy <= r * r
         else:
-            mask = (np.abs(dx) <= r) & (np.abs(dy) <= r * rng.uniform(0.3, 1.0))
-        sub = np.ix_(iy % size, ix % size)
-        tex[sub] += mask * (rng.choice([-1.0, 1.0]) * rng.uniform(0.8, 1.6))
+            mask = (np.abs(dx) <= r) & (np.abs(dy) <= r * rng.uniform(aspect_min, 1.0))
+        tex[np.ix_(iy % size, ix % size)] += mask * (rng.choice([-1.0, 1.0]) * rng.uniform(*amplitude))
+
+
+def _random_texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Log-intensity texture: smooth noise at two scales plus sharp-edged blobs, band-limited."""
+    coarse = _smooth_periodic(rng.standard_normal((size, size)), rng.uniform(4.0, 8.0))
+    fine = _smooth_periodic(rng.standard_normal((size, size)), rng.uniform(1.2, 2.0))
+    tex = 0.9 * coarse / coarse.std() + 0.35 * fine / fine.std()
+    add_blobs(tex, rng, int(rng.integers(15, 40)), radius=(3, 14), aspect_min=0.3, amplitude=(0.8, 1.6))
     # Light blur: edges span about a texel, so point-sampled renders do not alias badly.
     tex = _smooth_periodic(tex, 0.7)
     tex = (tex - tex.mean()) / tex.std()
@@ -1030,20 +1039,12 @@ def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: 
 # --------------------------------------------------------------------------------------------
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = text.lower().split("x")
-        return int(h), int(w)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size {text!r}: expected HxW, e.g. 96x128") from None
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = SynthConfig()
     p.add_argument("--out", type=Path, required=True, help="output folder (sequences go in OUT/seq_NNN)")
     p.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed; sequence i uses (seed, i)")
-    p.add_argument("--size", type=_parse_size, default=(d.height, d.width), help="HxW (default 96x128)")
+    p.add_argument("--size", type=lambda t: parse_size(t, example="96x128"), default=(d.height, d.width), help="HxW (default 96x128)")
     p.add_argument("--duration-s", type=float, default=d.duration_s, help="seconds per sequence (default 3)")
     p.add_argument("--window-ms", type=int, default=d.window_ms, help="ground-truth window (default 50)")
     p.add_argument("--render-step-us", type=int, default=d.render_step_us, help="render step (default 1000)")

@@ -32,6 +32,7 @@ import torch
 import torch.distributed as dist
 
 from . import losses
+from . import config
 from .config import SIZE_MULTIPLE, TESConfig, load_config, pad_to_multiple
 from .datasets import CLIP_LEN, ClipDataset, DatasetError, collate, open_sources
 from .network import TESNet, load_weights
@@ -87,13 +88,7 @@ class TrainSettings:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size {text!r}: expected HxW, e.g. 72x96") from None
-    if h <= 0 or w <= 0 or h % SIZE_MULTIPLE or w % SIZE_MULTIPLE:
-        raise argparse.ArgumentTypeError(f"size {text!r}: both sides must be positive multiples of {SIZE_MULTIPLE}")
-    return h, w
+    return config.parse_size(text, SIZE_MULTIPLE)
 
 
 def variant_config(cfg: TESConfig, ablation: str) -> TESConfig:

@@ -41,25 +41,7 @@ const B: usize = 5;
 const H: usize = 72;
 const W: usize = 96;
 
-fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], data: &[u8]) -> Vec<u8> {
-    let dims = match shape.len() {
-        1 => format!("({},)", shape[0]),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
-    };
-    let mut h = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {dims}, }}", if fortran { "True" } else { "False" });
-    let total = 10 + h.len() + 1;
-    h.push_str(&" ".repeat((64 - total % 64) % 64));
-    h.push('\n');
-    let mut b = b"\x93NUMPY\x01\x00".to_vec();
-    b.extend_from_slice(&(h.len() as u16).to_le_bytes());
-    b.extend_from_slice(h.as_bytes());
-    b.extend_from_slice(data);
-    b
-}
-
-fn f32_le(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
+use tes_events::npy::{f32_le_bytes as f32_le, npy_bytes};
 
 /// A sparse voxel texture for frame `t` (C order `[T, 2, B, H, W]` values).
 fn voxel_value(t: usize, s: usize, b: usize, y: usize, x: usize) -> f32 {
@@ -330,6 +312,7 @@ fn cases() -> Vec<Case> {
         c("two events 1e13 us apart", &["limit of 1000000"], file("ev.npz", pair_npz(50, 1000.0, |_, k, col| if k == "t" { col[49] = 1e13 }), &[])),
         c("--window-us 1", &["window length 1 us", "1000..=10000000"], file("ev.npz", pair_npz(50, 1000.0, |_, _, _| {}), &["--window-us", "1"])),
         c("--window-us -5", &["window length -5 us"], file("ev.npz", pair_npz(50, 1000.0, |_, _, _| {}), &["--window-us=-5"])),
+        c("--protocol clip:300 (15 s read at once)", &["clip:300 reads 300 windows", "10000000 us"], file("ev.npz", pair_npz(50, 1000.0, |_, _, _| {}), &["--protocol", "clip:300"])),
         c("a truncated npz", &["ev.npz", "zip"], file("ev.npz", pair_npz(50, 1000.0, |_, _, _| {})[..200].to_vec(), &[])),
         c("an npz without right_p", &["missing array `right_p`"], file("ev.npz", {
             let full = pair_npz(5, 1000.0, |_, _, _| {});

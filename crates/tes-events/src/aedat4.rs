@@ -5,15 +5,13 @@
 //! it); only the crate's generated, verified event-packet accessors are used. Only the first
 //! event stream (`EVTS`) of each file is read; timestamps are us.
 
-use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
 use crate::error::{format_err, io_err, Camera, EventsError, Result};
-use crate::events::{
-    check_time_order, check_window_us, DropCounts, Events, SensorSize, StereoWindow, WindowSource, MAX_WINDOWS,
-};
+use crate::events::SensorSize;
+use crate::stream::{EventChunks, Stream, StreamPair};
 
 const MAGIC: &[u8] = b"#!AER-DAT4.0\r\n";
 /// Largest IOHeader accepted (DV writes a few KiB).
@@ -330,21 +328,18 @@ fn unescape(s: &str) -> std::result::Result<String, String> {
     Ok(out)
 }
 
-struct Stream {
-    camera: Camera,
+/// One AEDAT4 file's event stream, an event packet per chunk (the pairing and windowing are
+/// tes-events/src/stream.rs's, shared with the Prophesee reader).
+pub struct Aedat4Decoder {
     path: PathBuf,
     container: Container,
     stream_id: u32,
-    size: SensorSize,
-    /// Buffered events (x, y, t, p), time-ordered.
-    buf: VecDeque<(f32, f32, i64, i8)>,
-    last_t: Option<i64>,
+    /// Events decoded so far (for the messages).
     read: u64,
-    eof: bool,
 }
 
-impl Stream {
-    fn open(camera: Camera, path: &Path) -> Result<Self> {
+impl Aedat4Decoder {
+    fn open(path: &Path) -> Result<(Self, SensorSize)> {
         let (container, streams) = Container::open(path)?;
         let (stream_id, size) = streams
             .iter()
@@ -352,24 +347,15 @@ impl Stream {
             .min_by_key(|s| s.id)
             .and_then(|s| Some((s.id, s.size?)))
             .ok_or_else(|| EventsError::Missing { path: path.into(), what: "an event stream (EVTS)".into() })?;
-        Ok(Stream { camera, path: path.into(), container, stream_id, size, buf: VecDeque::new(), last_t: None, read: 0, eof: false })
+        Ok((Aedat4Decoder { path: path.into(), container, stream_id, read: 0 }, size))
     }
+}
 
-    /// Decode packets until an event at or after `t` is buffered, or the file ends.
-    fn fill_until(&mut self, t: i64, dropped: &mut u64) -> Result<()> {
-        while !self.eof && self.last_t.is_none_or(|l| l < t) {
-            self.read_packet(dropped)?;
-        }
-        Ok(())
-    }
-
-    /// Decode the next packet of the event stream into the buffer (sets `eof` at the end).
-    fn read_packet(&mut self, dropped: &mut u64) -> Result<()> {
+impl EventChunks for Aedat4Decoder {
+    /// The next packet of the event stream (packets of other streams are skipped).
+    fn next_chunk(&mut self, out: &mut Vec<(i32, i32, i64, i8)>) -> Result<bool> {
         loop {
-            let Some((id, bytes)) = self.container.next_packet()? else {
-                self.eof = true;
-                return Ok(());
-            };
+            let Some((id, bytes)) = self.container.next_packet()? else { return Ok(false) };
             if id != self.stream_id {
                 continue;
             }
@@ -380,141 +366,26 @@ impl Stream {
                     format!("a packet of event stream {id} is not an event packet (reading after event {})", self.read),
                 ));
             }
-            let ep = aedat::events_generated::size_prefixed_root_as_event_packet(&bytes)
-                .map_err(|e| {
-                    let e = e.to_string();
-                    aedat_err(&self.path, format!("event packet after event {}: {}", self.read, e.lines().next().unwrap_or("").trim()))
-                })?;
-            let Some(elems) = ep.elements() else { return Ok(()) };
-            let mut ts = Vec::with_capacity(elems.len() + 1);
-            ts.extend(self.last_t);
-            ts.extend(elems.iter().map(|e| e.t()));
-            check_time_order(&ts, self.camera, self.read.saturating_sub(self.last_t.is_some() as u64))?;
-            for e in elems {
-                self.read += 1;
-                let (x, y) = (e.x(), e.y());
-                if x < 0 || y < 0 || x as usize >= self.size.width || y as usize >= self.size.height {
-                    *dropped += 1;
-                    continue;
-                }
-                self.buf.push_back((x as f32, y as f32, e.t(), if e.on() { 1 } else { -1 }));
-            }
-            if let Some(e) = elems.iter().last() {
-                self.last_t = Some(e.t());
-            }
-            return Ok(());
+            let ep = aedat::events_generated::size_prefixed_root_as_event_packet(&bytes).map_err(|e| {
+                let e = e.to_string();
+                aedat_err(&self.path, format!("event packet after event {}: {}", self.read, e.lines().next().unwrap_or("").trim()))
+            })?;
+            let Some(elems) = ep.elements() else { return Ok(true) };
+            out.extend(elems.iter().map(|e| (i32::from(e.x()), i32::from(e.y()), e.t(), if e.on() { 1 } else { -1 })));
+            self.read += elems.len() as u64;
+            return Ok(true);
         }
-    }
-
-    fn first_time(&mut self, dropped: &mut u64) -> Result<Option<i64>> {
-        while self.buf.is_empty() && !self.eof {
-            self.read_packet(dropped)?;
-        }
-        Ok(self.buf.front().map(|e| e.2))
-    }
-
-    /// Events in `[t0, t1)`; earlier buffered events are discarded.
-    fn take(&mut self, t0: i64, t1: i64, dropped: &mut u64) -> Result<Events> {
-        self.fill_until(t1, dropped)?;
-        while self.buf.front().is_some_and(|e| e.2 < t0) {
-            self.buf.pop_front();
-        }
-        let mut ev = Events::default();
-        while let Some(&(x, y, t, p)) = self.buf.front() {
-            if t >= t1 {
-                break;
-            }
-            ev.push(x, y, t, p);
-            self.buf.pop_front();
-        }
-        Ok(ev)
-    }
-
-    /// True when the file is exhausted and nothing at or after `t0` remains.
-    fn finished_before(&self, t0: i64) -> bool {
-        self.eof && self.buf.back().is_none_or(|e| e.2 < t0)
     }
 }
 
 /// A left and a right AEDAT4 file as back-to-back windows, from the later first event until one
 /// stream has no events left at a window's start.
-pub struct Aedat4Pair {
-    left: Stream,
-    right: Stream,
-    window_us: i64,
-    next_t0: Option<i64>,
-    index: usize,
-    drops: DropCounts,
-}
+pub type Aedat4Pair = StreamPair<Aedat4Decoder>;
 
-impl Aedat4Pair {
+impl StreamPair<Aedat4Decoder> {
     pub fn open(left: &Path, right: &Path, window_us: i64) -> Result<Self> {
-        check_window_us(window_us)?;
-        let mut l = Stream::open(Camera::Left, left)?;
-        let mut r = Stream::open(Camera::Right, right)?;
-        if l.size != r.size {
-            return Err(EventsError::InvalidArgument(format!(
-                "left is {}x{}, right is {}x{}",
-                l.size.height, l.size.width, r.size.height, r.size.width
-            )));
-        }
-        let mut drops = DropCounts::default();
-        let fl = l.first_time(&mut drops.outside_sensor)?;
-        let fr = r.first_time(&mut drops.outside_sensor)?;
-        let next_t0 = match (fl, fr) {
-            (Some(a), Some(b)) => Some(a.max(b)),
-            _ => None,
-        };
-        Ok(Aedat4Pair { left: l, right: r, window_us, next_t0, index: 0, drops })
-    }
-}
-
-impl WindowSource for Aedat4Pair {
-    fn sensor_size(&self) -> SensorSize {
-        self.left.size
-    }
-
-    fn len_hint(&self) -> Option<usize> {
-        None
-    }
-
-    fn next_window(&mut self) -> Result<Option<StereoWindow>> {
-        let Some(t0) = self.next_t0 else { return Ok(None) };
-        if self.index >= MAX_WINDOWS {
-            return Err(EventsError::InvalidArgument(format!(
-                "more than {MAX_WINDOWS} windows of {} us (the limit): a timestamp far from the others, or a too short window",
-                self.window_us
-            )));
-        }
-        let Some(t1) = t0.checked_add(self.window_us) else { return Ok(None) };
-        let left = self.left.take(t0, t1, &mut self.drops.outside_sensor)?;
-        let right = self.right.take(t0, t1, &mut self.drops.outside_sensor)?;
-        if left.is_empty() && self.left.finished_before(t0) || right.is_empty() && self.right.finished_before(t0) {
-            self.next_t0 = None;
-            return Ok(None);
-        }
-        // A gap in both streams that alone would take more windows than the limit (two events
-        // 1e13 us apart) is refused when it is first seen, not after a million empty windows.
-        let ahead = [self.left.buf.front(), self.right.buf.front()].into_iter().flatten().map(|e| e.2).min();
-        if let Some(a) = ahead {
-            let gap = (a as i128 - t1 as i128) / self.window_us as i128;
-            if self.index as i128 + gap >= MAX_WINDOWS as i128 {
-                return Err(EventsError::InvalidArgument(format!(
-                    "the next events after {t1} us are at {a} us: {gap} windows of {} us on the way, more than the \
-                     limit of {MAX_WINDOWS} (a timestamp far from the others, or a too short window)",
-                    self.window_us
-                )));
-            }
-        }
-        self.drops.empty_left_windows += left.is_empty() as u64;
-        self.drops.empty_right_windows += right.is_empty() as u64;
-        let w = StereoWindow { index: self.index, t_start_us: t0, t_end_us: t1, left, right, gt: None, file_index: None, name: None };
-        self.index += 1;
-        self.next_t0 = Some(t1);
-        Ok(Some(w))
-    }
-
-    fn drops(&self) -> DropCounts {
-        self.drops
+        let (l, ls) = Aedat4Decoder::open(left)?;
+        let (r, rs) = Aedat4Decoder::open(right)?;
+        StreamPair::new(Stream::new(Camera::Left, l, ls), Stream::new(Camera::Right, r, rs), window_us)
     }
 }

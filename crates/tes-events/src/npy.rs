@@ -435,29 +435,47 @@ pub fn open_npz(path: &Path) -> Result<zip::ZipArchive<File>> {
     zip::ZipArchive::new(f).map_err(|e| format_err(path, format!("not an .npz (zip) archive: {e}")))
 }
 
+/// The header of an `.npy` (format 1.0) as numpy writes it, `descr` such as `<f4`: padded
+/// with spaces so the data starts at a multiple of 64 bytes, or at exactly `reserve` bytes (a
+/// header rewritten in place once the shape is known; `None` when it does not fit).
+pub fn header_bytes(descr: &str, fortran: bool, shape: &[usize], reserve: Option<usize>) -> Option<Vec<u8>> {
+    let dims = match shape.len() {
+        1 => format!("({},)", shape[0]),
+        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+    };
+    let mut h = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {dims}, }}", if fortran { "True" } else { "False" });
+    // Magic (6) + version (2) + header length (2) + header + newline.
+    let total = 10 + h.len() + 1;
+    let pad = match reserve {
+        Some(r) => r.checked_sub(total)?,
+        None => (64 - total % 64) % 64,
+    };
+    h.push_str(&" ".repeat(pad));
+    h.push('\n');
+    let mut b = b"\x93NUMPY\x01\x00".to_vec();
+    b.extend_from_slice(&u16::try_from(h.len()).ok()?.to_le_bytes());
+    b.extend_from_slice(h.as_bytes());
+    Some(b)
+}
+
+/// A whole `.npy` file: the header of [`header_bytes`], then `data` (already in `descr`'s
+/// encoding and the declared order).
+pub fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], data: &[u8]) -> Vec<u8> {
+    let mut b = header_bytes(descr, fortran, shape, None).expect("a header without a reserve always fits");
+    b.extend_from_slice(data);
+    b
+}
+
+/// Little-endian bytes of f32 values (`<f4` data).
+pub fn f32_le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
 
-    /// An .npy as numpy writes it (format 1.0, header padded to 64 bytes).
-    pub(crate) fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], data: &[u8]) -> Vec<u8> {
-        let dims = match shape.len() {
-            1 => format!("({},)", shape[0]),
-            _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
-        };
-        let mut h = format!(
-            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {dims}, }}",
-            if fortran { "True" } else { "False" }
-        );
-        let total = 10 + h.len() + 1;
-        h.push_str(&" ".repeat((64 - total % 64) % 64));
-        h.push('\n');
-        let mut b = b"\x93NUMPY\x01\x00".to_vec();
-        b.extend_from_slice(&(h.len() as u16).to_le_bytes());
-        b.extend_from_slice(h.as_bytes());
-        b.extend_from_slice(data);
-        b
-    }
+    pub(crate) use super::npy_bytes;
 
     #[test]
     fn every_layout_reads_the_same_array() {

@@ -57,20 +57,33 @@ pub fn write_u16_png(path: &Path, height: usize, width: usize, values: &[u16]) -
             lengths: format!("{} values for {height}x{width}", values.len()),
         });
     }
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_be_bytes()).collect();
+    write_png(path, height, width, png::ColorType::Grayscale, png::BitDepth::Sixteen, &bytes)
+}
+
+/// Write an 8-bit RGB PNG (`rgb`: 3 bytes per pixel, row-major) atomically.
+pub fn write_rgb_png(path: &Path, height: usize, width: usize, rgb: &[u8]) -> Result<()> {
+    if rgb.len() != height * width * 3 {
+        return Err(EventsError::LengthMismatch {
+            what: format!("PNG {}", path.display()),
+            lengths: format!("{} bytes for {height}x{width} RGB", rgb.len()),
+        });
+    }
+    write_png(path, height, width, png::ColorType::Rgb, png::BitDepth::Eight, rgb)
+}
+
+/// The one PNG writer: a temporary file in the same folder, then a rename.
+fn write_png(path: &Path, height: usize, width: usize, color: png::ColorType, depth: png::BitDepth, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().ok_or_else(|| format_err(path, "not a file path"))?;
     let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
     let result = (|| -> Result<()> {
         let file = File::create(&tmp).map_err(io_err(&tmp))?;
         let mut enc = png::Encoder::new(BufWriter::new(file), width as u32, height as u32);
-        enc.set_color(png::ColorType::Grayscale);
-        enc.set_depth(png::BitDepth::Sixteen);
+        enc.set_color(color);
+        enc.set_depth(depth);
         let mut writer = enc.write_header().map_err(|e| format_err(&tmp, format!("PNG: {e}")))?;
-        let mut bytes = Vec::with_capacity(values.len() * 2);
-        for v in values {
-            bytes.extend_from_slice(&v.to_be_bytes());
-        }
-        writer.write_image_data(&bytes).map_err(|e| format_err(&tmp, format!("PNG: {e}")))?;
+        writer.write_image_data(bytes).map_err(|e| format_err(&tmp, format!("PNG: {e}")))?;
         writer.finish().map_err(|e| format_err(&tmp, format!("PNG: {e}")))?;
         std::fs::rename(&tmp, path).map_err(io_err(path))
     })();

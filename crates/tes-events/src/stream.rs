@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 use crate::error::{Camera, EventsError, Result};
-use crate::events::{DropCounts, Events, SensorSize, StereoWindow, WindowSource};
+use crate::events::{check_window_us, DropCounts, Events, SensorSize, StereoWindow, WindowSource, MAX_WINDOWS};
 
 /// One camera's decoder: yields the file's events in chunks, in file order.
 pub trait EventChunks {
@@ -105,9 +105,7 @@ pub struct StreamPair<D> {
 
 impl<D: EventChunks> StreamPair<D> {
     pub(crate) fn new(mut left: Stream<D>, mut right: Stream<D>, window_us: i64) -> Result<Self> {
-        if window_us <= 0 {
-            return Err(EventsError::InvalidArgument("window length must be > 0".into()));
-        }
+        check_window_us(window_us)?;
         if left.size != right.size {
             return Err(EventsError::InvalidArgument(format!(
                 "left is {}x{}, right is {}x{}",
@@ -136,12 +134,31 @@ impl<D: EventChunks> WindowSource for StreamPair<D> {
 
     fn next_window(&mut self) -> Result<Option<StereoWindow>> {
         let Some(t0) = self.next_t0 else { return Ok(None) };
-        let t1 = t0 + self.window_us;
+        if self.index >= MAX_WINDOWS {
+            return Err(EventsError::InvalidArgument(format!(
+                "more than {MAX_WINDOWS} windows of {} us (the limit): a timestamp far from the others, or a too short window",
+                self.window_us
+            )));
+        }
+        let Some(t1) = t0.checked_add(self.window_us) else { return Ok(None) };
         let left = self.left.take(t0, t1, &mut self.drops.outside_sensor)?;
         let right = self.right.take(t0, t1, &mut self.drops.outside_sensor)?;
         if left.is_empty() && self.left.finished_before(t0) || right.is_empty() && self.right.finished_before(t0) {
             self.next_t0 = None;
             return Ok(None);
+        }
+        // A gap in both streams that alone would take more windows than the limit (two events
+        // 1e13 us apart) is refused when it is first seen, not after a million empty windows.
+        let ahead = [self.left.buf.front(), self.right.buf.front()].into_iter().flatten().map(|e| e.2).min();
+        if let Some(a) = ahead {
+            let gap = (a as i128 - t1 as i128) / self.window_us as i128;
+            if self.index as i128 + gap >= MAX_WINDOWS as i128 {
+                return Err(EventsError::InvalidArgument(format!(
+                    "the next events after {t1} us are at {a} us: {gap} windows of {} us on the way, more than the \
+                     limit of {MAX_WINDOWS} (a timestamp far from the others, or a too short window)",
+                    self.window_us
+                )));
+            }
         }
         self.drops.empty_left_windows += left.is_empty() as u64;
         self.drops.empty_right_windows += right.is_empty() as u64;

@@ -1,6 +1,7 @@
 //! A stable-Rust mutation fuzzer over every parser of the event side: `.npy` (headers and data,
 //! as event columns, disparity stacks and voxel sequences), `.npz` (zip of `.npy`), voxel
-//! `.safetensors`, AEDAT4 (container, IOHeader flatbuffer, XML description, packets) and DSEC
+//! `.safetensors`, AEDAT4 (container, IOHeader flatbuffer, XML description, packets), Prophesee
+//! RAW (EVT 2.0 / 3.0 headers and words of every type) and DSEC
 //! sequence folders (HDF5 datasets of random shapes, types, storage and values, plus byte-level
 //! mutations of a valid `events.h5`). Every reader must return `Ok` or a typed error: a panic,
 //! an abort or a hang fails the test.
@@ -13,87 +14,9 @@ use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use tes_events::npy::npy_bytes;
 use tes_events::{Schedule, SensorSize, WindowSource};
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        // xorshift64*
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
-    }
-    fn chance(&mut self, k: usize) -> bool {
-        self.below(k) == 0
-    }
-}
-
-/// Values that break length arithmetic.
-const INTERESTING: &[u64] = &[0, 1, 2, 3, 4, 7, 8, 255, 256, 0x7fff, 0xffff, 0x7fff_ffff, 0xffff_ffff, 1 << 40, i64::MAX as u64, u64::MAX];
-
-fn mutate(rng: &mut Rng, b: &mut Vec<u8>) {
-    for _ in 0..1 + rng.below(6) {
-        match rng.below(7) {
-            0 if !b.is_empty() => {
-                let k = rng.below(b.len());
-                b[k] ^= 1 << rng.below(8);
-            }
-            1 => {
-                let k = rng.below(b.len() + 1);
-                b.truncate(k);
-            }
-            2 => {
-                let k = rng.below(b.len() + 1);
-                b.insert(k, rng.next() as u8);
-            }
-            3 if !b.is_empty() => {
-                let k = rng.below(b.len());
-                b.remove(k);
-            }
-            4 if b.len() >= 8 => {
-                // An interesting little-endian u32 or u64 over a length-like field.
-                let v = INTERESTING[rng.below(INTERESTING.len())];
-                let w = if rng.chance(2) { 4 } else { 8 };
-                let k = rng.below(b.len() - w + 1);
-                b[k..k + w].copy_from_slice(&v.to_le_bytes()[..w]);
-            }
-            5 if !b.is_empty() => {
-                // Replace an ASCII digit run (header text: shapes, sizes) by another number.
-                let k = rng.below(b.len());
-                if b[k].is_ascii_digit() {
-                    let n = INTERESTING[rng.below(INTERESTING.len())].to_string();
-                    let end = (k..b.len()).find(|&i| !b[i].is_ascii_digit()).unwrap_or(b.len());
-                    b.splice(k..end, n.bytes());
-                }
-            }
-            _ if !b.is_empty() => {
-                let k = rng.below(b.len());
-                b[k] = rng.next() as u8;
-            }
-            _ => {}
-        }
-    }
-}
-
-fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], data: &[u8]) -> Vec<u8> {
-    let dims = match shape.len() {
-        1 => format!("({},)", shape[0]),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
-    };
-    let mut h = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {dims}, }}", if fortran { "True" } else { "False" });
-    let total = 10 + h.len() + 1;
-    h.push_str(&" ".repeat((64 - total % 64) % 64));
-    h.push('\n');
-    let mut b = b"\x93NUMPY\x01\x00".to_vec();
-    b.extend_from_slice(&(h.len() as u16).to_le_bytes());
-    b.extend_from_slice(h.as_bytes());
-    b.extend_from_slice(data);
-    b
-}
+use tes_fuzzkit::{mutate, Rng, INTERESTING};
 
 fn f32_bytes(v: impl Iterator<Item = f32>) -> Vec<u8> {
     v.flat_map(|x| x.to_le_bytes()).collect()
@@ -289,6 +212,57 @@ fn fuzz_aedat4(rng: &mut Rng, dir: &Path) {
     }
 }
 
+/// A Prophesee RAW file (EVT 2.0 or 3.0) of a 12 x 16 sensor: its header and a run of words of
+/// every type (time high rising, so the decoder gets past its first error path).
+fn raw_bytes(rng: &mut Rng, evt3: bool, words: usize) -> Vec<u8> {
+    let mut b = if evt3 { "% evt 3.0\n% geometry 16x12\n% end\n" } else { "% format EVT2;height=12;width=16\n% end\n" }.as_bytes().to_vec();
+    let mut high = 0u32;
+    for _ in 0..words {
+        if evt3 {
+            let w: u16 = match rng.below(10) {
+                0 => {
+                    high += 1;
+                    0x8 << 12 | (high as u16 & 0xfff) // TIME_HIGH
+                }
+                1 => 0x6 << 12 | rng.below(0x1000) as u16, // TIME_LOW
+                2 | 3 => rng.below(14) as u16,           // ADDR_Y
+                4 => 0x2 << 12 | (rng.below(2) as u16) << 11 | rng.below(18) as u16, // ADDR_X
+                5 => 0x3 << 12 | (rng.below(2) as u16) << 11 | rng.below(18) as u16, // VECT_BASE_X
+                6 => 0x4 << 12 | rng.below(0x1000) as u16, // VECT_12
+                7 => 0x5 << 12 | rng.below(0x100) as u16,  // VECT_8
+                _ => ([0xA, 0xE, 0xF, 0x1, 0x7][rng.below(5)] as u16) << 12 | rng.below(0x1000) as u16,
+            };
+            b.extend_from_slice(&w.to_le_bytes());
+        } else {
+            let w: u32 = match rng.below(6) {
+                0 => {
+                    high += 1;
+                    0x8 << 28 | high // EVT_TIME_HIGH
+                }
+                1..=3 => (rng.below(2) as u32) << 28 | (rng.below(64) as u32) << 22 | (rng.below(18) as u32) << 11 | rng.below(14) as u32,
+                _ => ([0xA, 0xE, 0xF, 0x3][rng.below(4)] as u32) << 28 | rng.below(1 << 20) as u32,
+            };
+            b.extend_from_slice(&w.to_le_bytes());
+        }
+    }
+    b
+}
+
+fn fuzz_evt(rng: &mut Rng, dir: &Path) {
+    let (evt3, words) = (rng.chance(2), 1 + rng.below(400));
+    let mut b = raw_bytes(rng, evt3, words);
+    mutate(rng, &mut b);
+    let (l, r) = (dir.join("l.raw"), dir.join("r.raw"));
+    write(&l, &b);
+    let evt3 = rng.chance(2);
+    let valid = raw_bytes(rng, evt3, 400);
+    write(&r, &valid);
+    let (a, c) = if rng.chance(2) { (&l, &r) } else { (&r, &l) };
+    if let Ok(mut src) = tes_events::prophesee::RawPair::open(a, c, 1_000) {
+        drain(&mut src, 32);
+    }
+}
+
 /// A DSEC camera folder with datasets of random shapes, types, storage and values.
 fn dsec_camera(rng: &mut Rng, d: &Path, h: usize, w: usize) {
     std::fs::create_dir_all(d).unwrap();
@@ -412,7 +386,7 @@ fn fuzz_event_readers() {
     let secs: f64 = std::env::var("TES_FUZZ_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(3.0);
     let seed: u64 = std::env::var("TES_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0xe7e4_75);
     let only: Option<Vec<String>> = std::env::var("TES_FUZZ_TARGETS").ok().map(|s| s.split(',').map(String::from).collect());
-    let targets = ["npy", "npz", "voxels", "aedat4", "dsec"];
+    let targets = ["npy", "npz", "voxels", "aedat4", "evt", "dsec"];
     let active: Vec<usize> = (0..targets.len()).filter(|&i| only.as_ref().is_none_or(|o| o.iter().any(|t| t == targets[i]))).collect();
     assert!(!active.is_empty(), "TES_FUZZ_TARGETS names no target of {targets:?}");
     let dir = tempfile::tempdir().unwrap();
@@ -442,6 +416,7 @@ fn fuzz_event_readers() {
             "npz" => fuzz_npz(&mut rng, dir.path()),
             "voxels" => fuzz_voxels(&mut rng, dir.path()),
             "aedat4" => fuzz_aedat4(&mut rng, dir.path()),
+            "evt" => fuzz_evt(&mut rng, dir.path()),
             _ => fuzz_dsec(&mut rng, dir.path(), &valid),
         }
         cases[t] += 1;

@@ -254,3 +254,18 @@ fn events_going_backwards_across_words_are_an_error() {
     let msg = e.err().map(|e| e.to_string()).unwrap_or_default();
     assert!(msg.contains("timestamps go backwards"), "{msg}");
 }
+
+#[test]
+fn a_gap_of_more_windows_than_the_limit_is_refused_when_seen() {
+    // Both cameras jump ~4.8 hours ahead (the last time high of EVT 2.0): 17 million windows of
+    // 1 ms, more than tes_events::MAX_WINDOWS, are refused at once instead of planned.
+    let dir = tempfile::tempdir().unwrap();
+    let w = [th2(0), cd2(true, 1, 1, 1), th2(0x0fff_fff0), cd2(true, 2, 2, 2)];
+    let l = write(dir.path(), "l.raw", EVT2, &words32(&w));
+    let r = write(dir.path(), "r.raw", EVT2, &words32(&w));
+    let mut pair = RawPair::open(&l, &r, 1_000).unwrap();
+    let e = pair.next_window().unwrap_err().to_string();
+    assert!(e.contains("windows of 1000 us on the way") && e.contains("limit of 1000000"), "{e}");
+    let e = RawPair::open(&l, &r, 5).err().expect("a 5 us window is refused").to_string();
+    assert!(e.contains("window length 5 us is outside"), "{e}");
+}

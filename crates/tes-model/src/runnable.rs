@@ -144,7 +144,7 @@ pub fn check_package(pkg: &Package) -> Result<(), PackageError> {
     for step in &m.plan {
         match step {
             Step::Custom { name, domain, op_type, version, inputs, outputs } => {
-                let arity = TES_OPS.iter().find(|(op, _)| op == op_type).map(|(_, a)| *a);
+                let arity = TES_OPS.iter().find(|s| s.name == op_type).map(|s| s.arity());
                 match arity {
                     Some(a) if domain == TES_DOMAIN && *version == TES_DOMAIN_VERSION => {
                         if inputs.len() != a || outputs.len() != 1 {

@@ -11,20 +11,7 @@ use common::*;
 use std::time::{Duration, Instant};
 use tes_model::graph::{decode_model, encode_model};
 use tes_model::pb;
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        // xorshift64*
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
-    }
-}
+use tes_fuzzkit::Rng;
 
 fn seeds() -> Vec<pb::ModelProto> {
     let chain = model(

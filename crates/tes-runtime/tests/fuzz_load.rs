@@ -11,20 +11,7 @@ mod graphs;
 
 use std::time::{Duration, Instant};
 use tes_runtime::{Backend, Model, ModelOptions};
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        // xorshift64*
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
-    }
-}
+use tes_fuzzkit::Rng;
 
 /// Sizes that aborted or panicked before they were checked, and ordinary ones.
 const SIZES: &[i64] = &[-1, 0, 1, 2, 3, 4, 5, 6, 7, 100_000, 1 << 31, 1 << 40, 1 << 62, i64::MAX];

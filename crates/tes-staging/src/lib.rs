@@ -184,6 +184,22 @@ impl Staging {
     }
 }
 
+impl Staging {
+    /// Moves the finished file `name` of the staging folder to `out` (an output that is one
+    /// file, such as `tes voxelize`'s), then removes the folder with whatever else it held.
+    pub fn commit_file(mut self, name: &str) -> Result<()> {
+        let mut live = LIVE.write().unwrap_or_else(|e| e.into_inner());
+        if self.out.symlink_metadata().is_ok() {
+            return Err(StagingError::Appeared(self.out.clone()));
+        }
+        std::fs::rename(self.dir.join(name), &self.out).map_err(io_err(&self.out))?;
+        let _ = std::fs::remove_dir_all(&self.dir);
+        live.retain(|d| d != &self.dir);
+        self.done = true;
+        Ok(())
+    }
+}
+
 impl Drop for Staging {
     fn drop(&mut self) {
         if !self.done {
@@ -246,6 +262,20 @@ fn on_signal(sig: libc::c_int) -> ! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn commit_file_moves_one_file_and_removes_the_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("grids.npy");
+        let s = Staging::new(&out).unwrap();
+        let dir = s.dir().to_path_buf();
+        std::fs::write(dir.join("main"), b"x").unwrap();
+        std::fs::write(dir.join("scratch"), b"y").unwrap();
+        s.commit_file("main").unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"x");
+        assert!(!dir.exists());
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
+    }
 
     #[test]
     fn commit_renames_and_drop_removes() {

@@ -48,18 +48,7 @@ def random_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     fine = synth._smooth_periodic(rng.standard_normal((size, size)), rng.uniform(0.8, 2.5))
     w_fine = rng.uniform(0.1, 1.0)
     tex = coarse / coarse.std() + w_fine * fine / fine.std()
-    for _ in range(int(rng.integers(0, 60))):
-        cx, cy = rng.uniform(0, size, 2)
-        r = rng.uniform(2, 20)
-        ix = np.arange(int(cx - r) - 1, int(cx + r) + 2)
-        iy = np.arange(int(cy - r) - 1, int(cy + r) + 2)
-        dx = (ix + 0.5 - cx)[None, :]
-        dy = (iy + 0.5 - cy)[:, None]
-        if rng.random() < 0.5:
-            mask = dx * dx + dy * dy <= r * r
-        else:
-            mask = (np.abs(dx) <= r) & (np.abs(dy) <= r * rng.uniform(0.2, 1.0))
-        tex[np.ix_(iy % size, ix % size)] += mask * (rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 2.5))
+    synth.add_blobs(tex, rng, int(rng.integers(0, 60)), radius=(2, 20), aspect_min=0.2, amplitude=(0.5, 2.5))
     tex = synth._smooth_periodic(tex, rng.uniform(0.5, 1.0))
     tex = (tex - tex.mean()) / tex.std()
     mean = math.log(rng.uniform(0.08, 0.5))

@@ -16,7 +16,7 @@ use tes_metrics::{DsecEvaluator, MvsecEvaluator};
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
 use super::common::{backend_parser, choose_backend, mode_parser};
-use super::run::{turbo, write_rgb_png, Staging};
+use super::run::{turbo, Staging};
 
 /// The shipped model the demo runs, relative to the repository root: the exported graph and its
 /// golden clip. Its package (`tes convert`; the graph's weights travel three times in a package,
@@ -90,7 +90,7 @@ fn write_pair_png(path: &Path, pred: &Array2<f32>, gt: Option<&[f32]>, max_disp:
             rgb[(y * width + w + gap + x) * 3..][..3].copy_from_slice(&c);
         }
     }
-    write_rgb_png(path, width, h, &rgb)
+    Ok(tes_events::png_io::write_rgb_png(path, h, width, &rgb)?)
 }
 
 /// The shipped model's package, converted from `models/` when missing or older than the graph.

@@ -56,6 +56,14 @@ impl std::fmt::Display for Protocol {
 
 impl Protocol {
     /// The window length to ask the reader for, given one window's `window_us`.
+    /// Windows each output sees.
+    pub fn windows(self) -> usize {
+        match self {
+            Protocol::Stream => 1,
+            Protocol::Clip(n) => n,
+        }
+    }
+
     pub fn reader_window_us(self, window_us: i64) -> Option<i64> {
         match self {
             Protocol::Stream => Some(window_us),

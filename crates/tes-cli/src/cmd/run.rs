@@ -231,9 +231,11 @@ pub fn open_source(input: &Input, grid: &GridSpec) -> Result<(Source, Tests)> {
         }
         return Ok((voxel_source(first, grid)?, None));
     }
+    tes_events::events::check_window_us(args.window_us).context("--window-us")?;
+    let max = tes_events::events::MAX_WINDOW_US;
     let reader_window_us = match args.protocol.reader_window_us(args.window_us) {
-        Some(w) if args.window_us > 0 => w,
-        _ => bail!("--window-us {} under --protocol {}: expected a positive window that fits", args.window_us, args.protocol),
+        Some(w) if w <= max => w,
+        _ => bail!("--protocol {} reads {} windows of {} us at once, more than {max} us", args.protocol, args.protocol.windows(), args.window_us),
     };
     let clip = match args.protocol {
         Protocol::Stream => None,
@@ -315,22 +317,7 @@ fn voxel_source(path: &Path, grid: &GridSpec) -> Result<Source> {
 
 /// A `.npy` (format 1.0) of a little-endian f32 array.
 pub fn write_npy(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
-    let dims = match shape.len() {
-        1 => format!("({},)", shape[0]),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
-    };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
-    // Magic (6) + version (2) + header length (2) + header, padded to a multiple of 64.
-    let total = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - total % 64) % 64));
-    header.push('\n');
-    let mut bytes = Vec::with_capacity(10 + header.len() + data.len() * 4);
-    bytes.extend_from_slice(b"\x93NUMPY\x01\x00");
-    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    bytes.extend_from_slice(header.as_bytes());
-    for v in data {
-        bytes.extend_from_slice(&v.to_le_bytes());
-    }
+    let bytes = tes_events::npy::npy_bytes("<f4", false, shape, &tes_events::npy::f32_le_bytes(data));
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
@@ -350,17 +337,7 @@ fn write_color_png(path: &Path, disp: &ndarray::Array2<f32>, max_disp: f32) -> R
     for &d in disp.iter() {
         rgb.extend_from_slice(&if d.is_finite() { turbo(d / max_disp) } else { [0, 0, 0] });
     }
-    write_rgb_png(path, w, h, &rgb)
-}
-
-/// An 8-bit RGB PNG of `width x height` pixels.
-pub(crate) fn write_rgb_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
-    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(rgb)?;
-    Ok(())
+    Ok(tes_events::png_io::write_rgb_png(path, h, w, &rgb)?)
 }
 
 pub use tes_staging::Staging;

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use tes_events::{Representation, SensorSize};
 
 use super::protocol::{representation_of, Protocol};
-use super::run::{open_source, GridSpec, Input};
+use super::run::{open_source, GridSpec, Input, Staging};
 
 #[derive(Args, Debug)]
 pub struct VoxelizeArgs {
@@ -68,42 +68,13 @@ fn package_grid(dir: &Path) -> Result<GridSpec> {
 }
 
 /// A temporary file beside `out`, removed unless renamed to `out`.
-struct TempFile {
-    path: PathBuf,
-    done: bool,
-}
-
-impl TempFile {
-    fn beside(out: &Path, tag: &str) -> Result<TempFile> {
-        let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let name = out.file_name().ok_or_else(|| anyhow!("{} is not a file path", out.display()))?;
-        let path = parent.join(format!(".{}.{tag}-{}", name.to_string_lossy(), std::process::id()));
-        Ok(TempFile { path, done: false })
-    }
-}
-
-impl Drop for TempFile {
-    fn drop(&mut self) {
-        if !self.done {
-            let _ = std::fs::remove_file(&self.path);
-        }
-    }
-}
-
 /// Room for the `.npy` header, rewritten once the frame count is known.
 const NPY_HEADER: usize = 256;
 /// Room for the safetensors JSON header (three tensors), space-padded.
 const ST_HEADER: usize = 1024;
 
-fn npy_header(shape: &[usize]) -> Vec<u8> {
-    let dims = shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ");
-    let mut h = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({dims}), }}");
-    h.push_str(&" ".repeat(NPY_HEADER - 10 - 1 - h.len()));
-    h.push('\n');
-    let mut b = b"\x93NUMPY\x01\x00".to_vec();
-    b.extend_from_slice(&((NPY_HEADER - 10) as u16).to_le_bytes());
-    b.extend_from_slice(h.as_bytes());
-    b
+fn npy_header(shape: &[usize]) -> Result<Vec<u8>> {
+    tes_events::npy::header_bytes("<f4", false, shape, Some(NPY_HEADER)).ok_or_else(|| anyhow!("shape {shape:?}: too long for the .npy header"))
 }
 
 fn st_header(t: usize, frame: &[usize]) -> Result<Vec<u8>> {
@@ -167,10 +138,12 @@ pub fn run(args: VoxelizeArgs) -> Result<()> {
     };
     let (mut source, _) = open_source(&input, &grid)?;
 
-    let main = TempFile::beside(&args.out, "partial")?;
-    let right_tmp = TempFile::beside(&args.out, "right")?;
-    let mut out = BufWriter::new(File::create(&main.path).with_context(|| format!("creating {}", main.path.display()))?);
-    let mut right = if safetensors { Some(BufWriter::new(File::create(&right_tmp.path)?)) } else { None };
+    // Both files live in a staging folder beside `--out` until the main one is complete: an
+    // error or an interrupt leaves nothing (tes-staging).
+    let staging = Staging::new(&args.out)?;
+    let (main, right_tmp) = (staging.dir().join("grids"), staging.dir().join("right"));
+    let mut out = BufWriter::new(File::create(&main).with_context(|| format!("creating {}", main.display()))?);
+    let mut right = if safetensors { Some(BufWriter::new(File::create(&right_tmp)?)) } else { None };
     out.write_all(&vec![0u8; if safetensors { 8 + ST_HEADER } else { NPY_HEADER }])?;
 
     let bar = match source.len() {
@@ -183,6 +156,7 @@ pub fn run(args: VoxelizeArgs) -> Result<()> {
     );
     let (mut t_us, mut frame_shape) = (Vec::new(), None);
     while let Some(f) = source.next().with_context(|| format!("reading window {}", t_us.len()))? {
+        let _hold = staging.hold();
         let l = f.left.as_standard_layout();
         let r = f.right.as_standard_layout();
         frame_shape.get_or_insert_with(|| l.shape().to_vec());
@@ -199,9 +173,10 @@ pub fn run(args: VoxelizeArgs) -> Result<()> {
         bail!("the input has no windows (no time where both cameras have data)");
     };
     let t = t_us.len();
+    let hold = staging.hold();
     let file = if let Some(rw) = right {
         drop(rw.into_inner().map_err(|e| e.into_error())?); // flushed and closed
-        std::io::copy(&mut File::open(&right_tmp.path)?, &mut out)?;
+        std::io::copy(&mut File::open(&right_tmp)?, &mut out)?;
         for v in &t_us {
             out.write_all(&v.to_le_bytes())?;
         }
@@ -213,14 +188,13 @@ pub fn run(args: VoxelizeArgs) -> Result<()> {
         let mut f = out.into_inner().map_err(|e| e.into_error())?;
         f.seek(SeekFrom::Start(0))?;
         let shape: Vec<usize> = [t, 2].into_iter().chain(frame.iter().copied()).collect();
-        f.write_all(&npy_header(&shape))?;
+        f.write_all(&npy_header(&shape)?)?;
         f
     };
     file.sync_all()?;
     drop(file);
-    std::fs::rename(&main.path, &args.out).with_context(|| format!("renaming into {}", args.out.display()))?;
-    let mut main = main;
-    main.done = true;
+    drop(hold);
+    staging.commit_file("grids")?;
     eprintln!("wrote {t} window(s) of {frame:?} grids per camera ({}) to {}", grid.representation, args.out.display());
     if let Some(line) = source.drops_summary() {
         eprintln!("{line}");
@@ -234,7 +208,7 @@ mod tests {
 
     #[test]
     fn headers_have_their_reserved_sizes() {
-        let h = npy_header(&[123456, 2, 15, 480, 640]);
+        let h = npy_header(&[123456, 2, 15, 480, 640]).unwrap();
         assert_eq!(h.len(), NPY_HEADER);
         assert_eq!(h.len() % 64, 0);
         assert!(std::str::from_utf8(&h[10..]).unwrap().contains("(123456, 2, 15, 480, 640)"));
