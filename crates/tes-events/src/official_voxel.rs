@@ -20,7 +20,7 @@
 
 use crate::error::{EventsError, Result};
 use crate::events::Events;
-use crate::voxel::{normalise_nonzero, VoxelDrops, VoxelGrid};
+use crate::voxel::{check_grid_call, normalise_nonzero, VoxelDrops, VoxelGrid};
 
 /// Builds `dsec-official` voxel grids of one size.
 #[derive(Debug, Clone)]
@@ -58,23 +58,8 @@ impl OfficialGridder {
 
     /// As [`grid`](Self::grid), writing `[bins, height, width]` into `out` (every value of it).
     pub fn grid_into(&mut self, events: &Events, t0: i64, t1: i64, out: &mut [f32]) -> Result<VoxelDrops> {
-        if t1 <= t0 {
-            return Err(EventsError::InvalidArgument(format!("empty window [{t0}, {t1})")));
-        }
-        if out.len() != self.len() {
-            return Err(EventsError::InvalidArgument(format!(
-                "voxel output holds {} values, expected {}",
-                out.len(),
-                self.len()
-            )));
-        }
+        check_grid_call(events, t0, t1, out.len(), self.len())?;
         let n = events.t.len();
-        if events.x.len() != n || events.y.len() != n || events.p.len() != n {
-            return Err(EventsError::LengthMismatch {
-                what: "events x, y, t, p".into(),
-                lengths: format!("{}, {}, {}, {}", events.x.len(), events.y.len(), n, events.p.len()),
-            });
-        }
         out.fill(0.0);
         let mut drops = VoxelDrops::default();
         let in_window = |t: i64| t >= t0 && t < t1;

@@ -119,22 +119,7 @@ impl VoxelGridder {
 
     /// As [`grid`](Self::grid), writing `[bins, height, width]` into `out` (every value of it).
     pub fn grid_into(&mut self, events: &Events, t0: i64, t1: i64, out: &mut [f32]) -> Result<VoxelDrops> {
-        if t1 <= t0 {
-            return Err(EventsError::InvalidArgument(format!("empty window [{t0}, {t1})")));
-        }
-        if out.len() != self.len() {
-            return Err(EventsError::InvalidArgument(format!(
-                "voxel output holds {} values, expected {}",
-                out.len(),
-                self.len()
-            )));
-        }
-        if events.x.len() != events.t.len() || events.y.len() != events.t.len() || events.p.len() != events.t.len() {
-            return Err(EventsError::LengthMismatch {
-                what: "events x, y, t, p".into(),
-                lengths: format!("{}, {}, {}, {}", events.x.len(), events.y.len(), events.t.len(), events.p.len()),
-            });
-        }
+        check_grid_call(events, t0, t1, out.len(), self.len())?;
         let (drops, stats) = self.accumulate(events, t0, t1, out);
         self.normalise_in_place(out, stats);
         Ok(drops)
@@ -573,6 +558,25 @@ fn floor(v: f32) -> isize {
 /// One-shot convenience: the normalised voxel grid of `events` in `[t0, t1)`.
 pub fn voxel_grid(events: &Events, t0: i64, t1: i64, bins: usize, height: usize, width: usize) -> Result<VoxelGrid> {
     Ok(VoxelGridder::new(bins, height, width)?.grid(events, t0, t1)?.0)
+}
+
+/// What every grid's `grid_into` checks first (both representations): a non-empty window, an
+/// output of the grid's size, event columns of one length.
+pub(crate) fn check_grid_call(events: &Events, t0: i64, t1: i64, out_len: usize, grid_len: usize) -> Result<()> {
+    if t1 <= t0 {
+        return Err(EventsError::InvalidArgument(format!("empty window [{t0}, {t1})")));
+    }
+    if out_len != grid_len {
+        return Err(EventsError::InvalidArgument(format!("voxel output holds {out_len} values, expected {grid_len}")));
+    }
+    let n = events.t.len();
+    if events.x.len() != n || events.y.len() != n || events.p.len() != n {
+        return Err(EventsError::LengthMismatch {
+            what: "events x, y, t, p".into(),
+            lengths: format!("{}, {}, {}, {}", events.x.len(), events.y.len(), n, events.p.len()),
+        });
+    }
+    Ok(())
 }
 
 #[cfg(test)]

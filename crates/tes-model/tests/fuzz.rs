@@ -116,27 +116,7 @@ fn fuzz_decode_check_cut() {
             0 => (0..rng.below(512)).map(|_| rng.next() as u8).collect(),
             1 => {
                 let mut b = encoded[rng.below(encoded.len())].clone();
-                for _ in 0..1 + rng.below(8) {
-                    match rng.below(4) {
-                        0 if !b.is_empty() => {
-                            let k = rng.below(b.len());
-                            b[k] ^= 1 << rng.below(8);
-                        }
-                        1 => {
-                            let k = rng.below(b.len() + 1);
-                            b.truncate(k);
-                        }
-                        2 => {
-                            let k = rng.below(b.len() + 1);
-                            b.insert(k, rng.next() as u8);
-                        }
-                        _ if !b.is_empty() => {
-                            let k = rng.below(b.len());
-                            b.remove(k);
-                        }
-                        _ => {}
-                    }
-                }
+                tes_fuzzkit::mutate(&mut rng, &mut b);
                 b
             }
             _ => {

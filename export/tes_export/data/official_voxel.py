@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .voxel import normalise
+from .voxel import event_arrays, normalise
 
 NAME = "dsec-official"
 BINS = 15  # their configuration (in_ch)
@@ -33,16 +33,7 @@ def accumulate(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int)
 
     ``p`` may be -1/+1 or 0/1 (> 0 is ON). Events with no corner inside the grid (or non-finite
     coordinates) add nothing."""
-    if bins < 1 or height <= 0 or width <= 0:
-        raise ValueError(f"voxel grid needs bins >= 1 and a non-empty frame, got {bins}x{height}x{width}")
-    if t1 <= t0:
-        raise ValueError(f"empty window [{t0}, {t1})")
-    x = np.asarray(x, dtype=np.float32)
-    y = np.asarray(y, dtype=np.float32)
-    t = np.asarray(t, dtype=np.int64)
-    p = np.asarray(p)
-    if not (x.shape == y.shape == t.shape == p.shape) or x.ndim != 1:
-        raise ValueError(f"events x, y, t, p of different shapes: {x.shape}, {y.shape}, {t.shape}, {p.shape}")
+    x, y, t, p = event_arrays(x, y, t, p, t0, t1, bins, height, width, min_bins=1)
     n_cells = bins * height * width
     grid = np.zeros(n_cells + 1, dtype=np.float32)  # the last cell takes the corners outside
     window = (t >= t0) & (t < t1)

@@ -12,14 +12,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def accumulate(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int) -> np.ndarray:
-    """Un-normalised voxel grid, float32 [bins, height, width].
-
-    ``p`` may be -1/+1 or 0/1 (> 0 is ON). Events with t outside [t0, t1) and events with no
-    neighbour inside the frame (or non-finite coordinates) are ignored.
-    """
-    if bins < 2 or height <= 0 or width <= 0:
-        raise ValueError(f"voxel grid needs bins >= 2 and a non-empty frame, got {bins}x{height}x{width}")
+def event_arrays(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int, min_bins: int):
+    """The checks every grid makes first (both representations): at least ``min_bins`` bins, a
+    non-empty frame and window, and x, y, t, p as 1-D arrays of one length (float32 coordinates,
+    int64 times); returns them."""
+    if bins < min_bins or height <= 0 or width <= 0:
+        raise ValueError(f"voxel grid needs bins >= {min_bins} and a non-empty frame, got {bins}x{height}x{width}")
     if t1 <= t0:
         raise ValueError(f"empty window [{t0}, {t1})")
     x = np.asarray(x, dtype=np.float32)
@@ -28,6 +26,16 @@ def accumulate(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int)
     p = np.asarray(p)
     if not (x.shape == y.shape == t.shape == p.shape) or x.ndim != 1:
         raise ValueError(f"events x, y, t, p of different shapes: {x.shape}, {y.shape}, {t.shape}, {p.shape}")
+    return x, y, t, p
+
+
+def accumulate(x, y, t, p, t0: int, t1: int, bins: int, height: int, width: int) -> np.ndarray:
+    """Un-normalised voxel grid, float32 [bins, height, width].
+
+    ``p`` may be -1/+1 or 0/1 (> 0 is ON). Events with t outside [t0, t1) and events with no
+    neighbour inside the frame (or non-finite coordinates) are ignored.
+    """
+    x, y, t, p = event_arrays(x, y, t, p, t0, t1, bins, height, width, min_bins=2)
     keep = (t >= t0) & (t < t1) & (x > -1) & (x < width) & (y > -1) & (y < height)
     x, y, t = x[keep], y[keep], t[keep]
     pol = np.where(p[keep] > 0, 1.0, -1.0).astype(np.float32)
