@@ -226,18 +226,10 @@ fn fuzz_manifest_then_load() {
             // A garbage or mutated subgraph whose checksum matches.
             let f = &files[rng.below(files.len())];
             let mut b = std::fs::read(good.join(f)).unwrap();
-            for _ in 0..1 + rng.below(4) {
-                match rng.below(3) {
-                    0 if !b.is_empty() => {
-                        let k = rng.below(b.len());
-                        b[k] ^= 1 << rng.below(8);
-                    }
-                    1 => {
-                        let k = rng.below(b.len() + 1);
-                        b.truncate(k);
-                    }
-                    _ => b = (0..rng.below(64)).map(|_| rng.next() as u8).collect(),
-                }
+            if rng.below(3) == 0 {
+                b = (0..rng.below(64)).map(|_| rng.next() as u8).collect();
+            } else {
+                tes_fuzzkit::mutate(&mut rng, &mut b);
             }
             std::fs::write(pkg.join(f), &b).unwrap();
             if let Some(files) = m.get_mut("files").and_then(|v| v.as_object_mut()) {
