@@ -27,6 +27,8 @@ if ! (
         DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
     fi
 
+    # --no-cache-dir: pip's wheel cache would hold a second copy of torch (~3 GB) that nothing
+    # reads again; disk, not bandwidth, is what CI machines run out of.
     if [ ! -x .venv/bin/python ]; then
         step "python venv (.venv)"
         python3 -m venv .venv
@@ -36,7 +38,7 @@ if ! (
     if [ "$_tes_mode" = demo ]; then
         if ! python -c "import onnxruntime" 2>/dev/null; then
             step "pip install onnxruntime (the ONNX Runtime library tes loads; no torch)"
-            python -m pip install -q --disable-pip-version-check "onnxruntime==1.31.1" "numpy==2.4.6"
+            python -m pip install -q --no-cache-dir --disable-pip-version-check "onnxruntime==1.31.1" "numpy==2.4.6"
         fi
         step "cargo build -p tes-cli (the tes binary; the first build takes a few minutes)"
         cargo build -p tes-cli
@@ -44,8 +46,8 @@ if ! (
         if ! python -c "import tes_export, torch, onnxruntime, h5py, hdf5plugin, pytest" 2>/dev/null \
            || [ export/pyproject.toml -nt .venv/.tes-installed ]; then
             step "pip install -e export[test] (torch is a large download the first time)"
-            python -m pip install -q --upgrade pip
-            python -m pip install -q -e "export[test]"
+            python -m pip install -q --no-cache-dir --upgrade pip
+            python -m pip install -q --no-cache-dir -e "export[test]"
             touch .venv/.tes-installed
         fi
         step "cargo build --workspace --all-targets"

@@ -562,14 +562,17 @@ fn bad_inputs_fail_cleanly() {
 }
 
 /// `frames` of a voxel npy for a long run (about 30 ms a frame: longer than the signal takes).
+/// Only the first frame is written; the rest is a hole the file system reads as zeros, so the
+/// 800 MB input takes no disk (CI machines have little).
 fn long_input(dir: &Path, frames: usize) -> PathBuf {
     let p = dir.join("long.npy");
     let one = f32_le(&voxels_c(1));
     let mut b = npy_bytes("<f4", false, &[frames, 2, B, H, W], &[]);
-    for _ in 0..frames {
-        b.extend_from_slice(&one);
-    }
-    std::fs::write(&p, b).unwrap();
+    let total = (b.len() + frames * one.len()) as u64;
+    b.extend_from_slice(&one);
+    let mut f = std::fs::File::create(&p).unwrap();
+    f.write_all(&b).unwrap();
+    f.set_len(total).unwrap();
     p
 }
 
