@@ -6,6 +6,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+#[path = "testdata.rs"]
+mod testdata;
+
 /// `golden.safetensors`: every tensor, by key `f{i:03}/{name}`.
 pub struct Golden {
     pub frames: usize,
@@ -14,16 +17,8 @@ pub struct Golden {
 
 impl Golden {
     pub fn load(path: &Path) -> Result<Golden, String> {
-        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
-        let mut tensors = BTreeMap::new();
-        for (k, v) in st.tensors() {
-            if v.dtype() != safetensors::Dtype::F32 {
-                return Err(format!("{k}: not f32"));
-            }
-            let data = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            tensors.insert(k, (v.shape().to_vec(), data));
-        }
+        let tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)> =
+            testdata::read_f32(path)?.into_iter().map(|(k, a)| (k, (a.shape, a.data))).collect();
         let frames = (0..).take_while(|i| tensors.contains_key(&format!("f{i:03}/disparity"))).count();
         if frames == 0 {
             return Err(format!("{}: no f000/disparity", path.display()));

@@ -23,15 +23,24 @@ pub fn arr(shape: &[usize], data: Vec<f32>) -> Array {
     Array { shape: shape.to_vec(), data }
 }
 
-/// Each operator's vector file (`testdata/<op>.safetensors`, graph `single_<op>.onnx`) and its
-/// input names, in order.
-pub const OPS: [(&str, &[&str]); 5] = [
-    ("spatial_warp", &["x", "flow"]),
-    ("cost_volume_warp", &["cost", "sf"]),
-    ("entropy", &["logits"]),
-    ("entropy_fusion", &["cost", "warped_cost", "w"]),
-    ("disparity_regression", &["logits"]),
-];
+/// Each operator of the table with its vector file (`testdata/<op>.safetensors`, graph
+/// `single_<op>.onnx`: the op type in snake case), its input names, in order, and its entry. A
+/// new operator without vectors fails here.
+pub fn ops() -> Vec<(String, Vec<&'static str>, &'static tes_kernels::operators::OpSignature)> {
+    tes_kernels::operators::OPERATORS
+        .iter()
+        .map(|op| {
+            let mut file = String::new();
+            for (i, c) in op.name.char_indices() {
+                if c.is_ascii_uppercase() && i > 0 {
+                    file.push('_');
+                }
+                file.push(c.to_ascii_lowercase());
+            }
+            (file, op.inputs.iter().map(|&(name, _)| name).collect(), op)
+        })
+        .collect()
+}
 
 /// How far an operator's output may be from the float64 torch reference: 1e-5, except the
 /// disparity of `DisparityRegression` (pixels, up to 4d - 1), which may be 1e-4 px off, the
@@ -44,16 +53,21 @@ pub fn tolerance(op: &str) -> f32 {
 /// Every tensor of `testdata/<name>.safetensors`, keyed by name.
 pub fn load(name: &str) -> BTreeMap<String, Array> {
     let path = dir().join(format!("{name}.safetensors"));
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| {
-        panic!("{}: {e}; regenerate with `python -m tes_export.op_vectors --out custom-ops/testdata`", path.display())
-    });
-    let st = safetensors::SafeTensors::deserialize(&bytes).expect("valid safetensors");
+    read_f32(&path).unwrap_or_else(|e| panic!("{e}; regenerate with `python -m tes_export.op_vectors --out custom-ops/testdata`"))
+}
+
+/// Every tensor of a float32 safetensors file, keyed by name (the vectors and golden clips).
+pub fn read_f32(path: &std::path::Path) -> Result<BTreeMap<String, Array>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     st.tensors()
         .into_iter()
         .map(|(k, v)| {
-            assert_eq!(v.dtype(), safetensors::Dtype::F32, "{k}");
+            if v.dtype() != safetensors::Dtype::F32 {
+                return Err(format!("{}: {k} is {:?}, not F32", path.display(), v.dtype()));
+            }
             let data = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            (k, Array { shape: v.shape().to_vec(), data })
+            Ok((k, Array { shape: v.shape().to_vec(), data }))
         })
         .collect()
 }

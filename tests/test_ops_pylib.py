@@ -21,13 +21,9 @@ from tes_export import ops
 ROOT = Path(__file__).resolve().parents[1]
 TESTDATA = ROOT / "custom-ops" / "testdata"
 
-OPS = {
-    "spatial_warp": ["x", "flow"],
-    "cost_volume_warp": ["cost", "sf"],
-    "entropy": ["logits"],
-    "entropy_fusion": ["cost", "warped_cost", "w"],
-    "disparity_regression": ["logits"],
-}
+# Every operator with vectors: `single_<op>.onnx` (its inputs named as in the operator table,
+# tes_kernels::operators) and `<op>.safetensors`, written by `tes_export.op_vectors`.
+OPS = sorted(p.stem[len("single_"):] for p in TESTDATA.glob("single_*.onnx"))
 
 
 def library() -> Path:
@@ -50,16 +46,26 @@ def cases(v: dict) -> list[str]:
     return sorted({k.split("/")[0] for k in v})
 
 
-@pytest.mark.parametrize("op", list(OPS))
+def test_each_vector_graph_holds_its_operator():
+    import onnx
+
+    assert OPS, f"no single_*.onnx in {TESTDATA}"
+    for op in OPS:
+        (node,) = onnx.load(str(TESTDATA / f"single_{op}.onnx")).graph.node
+        assert (node.domain, node.op_type) == ("tes", "".join(w.capitalize() for w in op.split("_"))), op
+
+
+@pytest.mark.parametrize("op", OPS)
 def test_operator_matches_torch(op):
     v = load_file(str(TESTDATA / f"{op}.safetensors"))
     s = session(TESTDATA / f"single_{op}.onnx")
     ref = getattr(ops, f"{op}_ref")
+    names = [i.name for i in s.get_inputs()]
     for k in cases(v):
-        feeds = {n: v[f"{k}/{n}"] for n in OPS[op]}
+        feeds = {n: v[f"{k}/{n}"] for n in names}
         (got,) = s.run(["out"], feeds)
         # torch itself, in float64 (its float32 grid_sample round trip alone is ~1e-5 off)
-        want = ref(*(torch.from_numpy(feeds[n]).double() for n in OPS[op])).float().numpy()
+        want = ref(*(torch.from_numpy(feeds[n]).double() for n in names)).float().numpy()
         # the disparity (pixels, up to 47) within the contract's 1e-4 px (custom-ops/testdata.rs)
         atol = 1e-4 if op == "disparity_regression" else 1e-5
         np.testing.assert_allclose(got, want, rtol=0, atol=atol, err_msg=f"{op}/{k}")

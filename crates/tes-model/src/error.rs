@@ -15,7 +15,7 @@ pub enum GraphError {
     Opset(String),
     #[error("node `{node}` uses domain `{domain}`, which is neither the standard ONNX domain nor `tes`")]
     UnknownDomain { node: String, domain: String },
-    #[error("node `{node}`: unknown tes operator `{op_type}` (known: {known})", known = tes_kernels::shapes::operator_names())]
+    #[error("node `{node}`: unknown tes operator `{op_type}` (known: {known})", known = tes_kernels::operators::operator_names())]
     UnknownTesOp { node: String, op_type: String },
     #[error("node `{node}` ({op_type}): expected {expected_inputs} input(s) and 1 output, found {inputs} input(s) and {outputs} output(s)")]
     TesArity { node: String, op_type: String, expected_inputs: usize, inputs: usize, outputs: usize },

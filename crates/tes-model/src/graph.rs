@@ -16,7 +16,7 @@ pub const MAX_OPSET: i64 = 22;
 
 /// The custom operators of domain `tes` (docs/contract.md) and their inputs; each has one
 /// output and no attributes. The list is tes-kernels', which every runtime adapter reads.
-pub use tes_kernels::shapes::OPERATORS as TES_OPS;
+pub use tes_kernels::operators::OPERATORS as TES_OPS;
 
 pub fn is_standard_domain(domain: &str) -> bool {
     domain.is_empty() || domain == "ai.onnx"
@@ -225,7 +225,7 @@ pub fn check(model: &pb::ModelProto) -> Result<CheckedGraph<'_>, GraphError> {
         if n.domain != TES_DOMAIN {
             return Err(GraphError::UnknownDomain { node: node_label(n, i), domain: n.domain.clone() });
         }
-        let Some(arity) = tes_kernels::shapes::operator(&n.op_type).map(|op| op.arity()) else {
+        let Some(arity) = tes_kernels::operators::operator(&n.op_type).map(|op| op.arity()) else {
             return Err(GraphError::UnknownTesOp { node: node_label(n, i), op_type: n.op_type.clone() });
         };
         if n.input.len() != arity || n.output.len() != 1 || n.input.iter().chain(&n.output).any(|s| s.is_empty()) {

@@ -6,6 +6,7 @@
 use crate::graph::{is_standard_domain, value_info_dims, CheckedGraph, TES_DOMAIN};
 use crate::manifest::{Dim, TensorSpec};
 use std::collections::HashMap;
+use tes_kernels::operators::OutputDim;
 use tract_onnx::pb;
 
 /// Element type (ONNX `TensorProto.DataType`) and shape (`None`: rank unknown).
@@ -84,32 +85,30 @@ fn attr<'a>(n: &'a pb::NodeProto, name: &str) -> Option<&'a pb::AttributeProto> 
     n.attribute.iter().find(|a| a.name == name)
 }
 
-/// Output types of a `tes` node from its input types (docs/contract.md).
+/// Output type of a `tes` node from its input types: the table's output rule
+/// (`tes_kernels::operators`), float32 like every input.
 pub fn tes_output_type(op_type: &str, inputs: &[Option<&TypeInfo>]) -> Option<TypeInfo> {
+    let op = tes_kernels::operators::operator(op_type)?;
     let first = inputs.first()?.as_ref()?;
-    match op_type {
-        // SpatialWarp, CostVolumeWarp, EntropyFusion: the shape of the warped / fused tensor.
-        "SpatialWarp" | "CostVolumeWarp" | "EntropyFusion" => Some((*first).clone()),
-        // Entropy: [N,1,D,H,W] -> [N,1,H,W] (sum over the disparity axis).
-        "Entropy" => Some(TypeInfo {
-            elem_type: first.elem_type,
-            shape: first.shape.as_ref().and_then(|s| {
-                (s.len() == 5).then(|| vec![s[0].clone(), s[1].clone(), s[3].clone(), s[4].clone()])
-            }),
-        }),
-        // DisparityRegression: [N,1,d,h,w] -> [N,4h,4w] (full-resolution disparity).
-        "DisparityRegression" => Some(TypeInfo {
-            elem_type: first.elem_type,
-            shape: first.shape.as_ref().and_then(|s| (s.len() == 5).then(|| vec![s[0].clone(), times4(&s[3]), times4(&s[4])])),
-        }),
-        _ => None,
-    }
+    let dim = |(i, ax): (usize, usize)| -> Option<Dim> {
+        let s = inputs.get(i)?.as_ref()?.shape.as_ref()?;
+        (s.len() == op.inputs[i].1).then(|| s[ax].clone())
+    };
+    let shape = op
+        .output_dims
+        .iter()
+        .map(|&o| match o {
+            OutputDim::Of(a) => dim(a),
+            OutputDim::Times(a, k) => dim(a).map(|d| times(&d, k)),
+        })
+        .collect::<Option<Vec<Dim>>>();
+    Some(TypeInfo { elem_type: first.elem_type, shape })
 }
 
-/// A dimension four times as large (a symbolic one becomes unknown, `?`).
-fn times4(d: &Dim) -> Dim {
+/// A dimension `k` times as large (a symbolic one becomes unknown, `?`).
+fn times(d: &Dim, k: usize) -> Dim {
     match d {
-        Dim::Fixed(v) if *v >= 0 => v.checked_mul(4).map_or(Dim::Symbolic("?".into()), Dim::Fixed),
+        Dim::Fixed(v) if *v >= 0 => v.checked_mul(k as i64).map_or(Dim::Symbolic("?".into()), Dim::Fixed),
         _ => Dim::Symbolic("?".into()),
     }
 }

@@ -32,9 +32,14 @@ pub mod error;
 pub mod golden;
 pub mod locate;
 mod model;
+mod plan;
 pub mod ort_env;
 mod stream;
 
 pub use error::{Result, RuntimeError, ORT_LIBRARY_HINT};
-pub use model::{family, named_intermediates, Backend, Mode, Model, ModelOptions, MAX_INTRA_THREADS, NAMED_INTERMEDIATES, OFFICIAL_NAMED_INTERMEDIATES};
-pub use stream::{StepTimes, Stream, StreamOptions, Trace};
+pub use model::{
+    family, named_intermediates, Backend, Model, ModelOptions, StreamOptions, MAX_INTRA_THREADS, NAMED_INTERMEDIATES,
+    OFFICIAL_NAMED_INTERMEDIATES,
+};
+pub use plan::Mode;
+pub use stream::{StepTimes, Stream, Trace};

@@ -1,15 +1,12 @@
 //! A loaded model: the package's execution plan compiled for one backend and mode, shared
 //! (read-only) by every stream.
 
-use crate::engine::{Graph, OrtConfig, OrtGraph, TractGraph};
 use crate::error::{Result, RuntimeError};
-use crate::stream::{Stream, StreamOptions};
+use crate::plan::{Mode, Plan};
 use ndarray::ArrayD;
-use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use tes_model::{InputSize, Package, StateSpec, Step};
-use tract_onnx::pb;
+use tes_model::{InputSize, Package, StateSpec};
 
 /// Which library runs the standard ONNX ops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -40,34 +37,19 @@ impl std::str::FromStr for Backend {
     }
 }
 
-/// How a step is executed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Mode {
-    /// The package's standard-op subgraphs, with the Rust kernels of the `tes` operators run
-    /// between them by the runtime.
-    Split,
-    /// The whole graph (with its `tes` nodes) in one session, the custom ops registered with
-    /// the backend.
-    Fused,
+/// Options of a stream.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StreamOptions {
+    /// [`Stream::step_at`] resets the state when the time since the previous step exceeds this
+    /// (microseconds), or when time goes backwards; `None`: never. Default 200 ms: windows come
+    /// every 50 ms (MVSEC) or 100 ms (DSEC's 10 Hz), so a larger gap means dropped data, and
+    /// warping a state that old by one frame's flow would fuse stale costs.
+    pub max_gap_us: Option<i64>,
 }
 
-impl Mode {
-    pub fn name(self) -> &'static str {
-        match self {
-            Mode::Split => "split",
-            Mode::Fused => "fused",
-        }
-    }
-}
-
-impl std::str::FromStr for Mode {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "split" => Ok(Mode::Split),
-            "fused" => Ok(Mode::Fused),
-            _ => Err(format!("unknown mode `{s}` (split, fused)")),
-        }
+impl Default for StreamOptions {
+    fn default() -> Self {
+        StreamOptions { max_gap_us: Some(200_000) }
     }
 }
 
@@ -152,55 +134,6 @@ pub fn named_intermediates(config: &serde_json::Value) -> &'static [&'static str
     }
 }
 
-/// The custom operators the split mode runs itself.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum CustomOp {
-    SpatialWarp,
-    CostVolumeWarp,
-    Entropy,
-    EntropyFusion,
-    DisparityRegression,
-}
-
-impl CustomOp {
-    fn parse(op_type: &str) -> Option<Self> {
-        Some(match op_type {
-            "SpatialWarp" => CustomOp::SpatialWarp,
-            "CostVolumeWarp" => CustomOp::CostVolumeWarp,
-            "Entropy" => CustomOp::Entropy,
-            "EntropyFusion" => CustomOp::EntropyFusion,
-            "DisparityRegression" => CustomOp::DisparityRegression,
-            _ => return None,
-        })
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            CustomOp::SpatialWarp => "SpatialWarp",
-            CustomOp::CostVolumeWarp => "CostVolumeWarp",
-            CustomOp::Entropy => "Entropy",
-            CustomOp::EntropyFusion => "EntropyFusion",
-            CustomOp::DisparityRegression => "DisparityRegression",
-        }
-    }
-    fn arity(self) -> usize {
-        tes_kernels::shapes::operator(self.name()).map_or(0, |op| op.arity())
-    }
-}
-
-/// One step of the compiled plan.
-pub(crate) enum Exec {
-    Graph { label: String, graph: Graph, inputs: Vec<String>, outputs: Vec<String> },
-    Kernel { label: String, op: CustomOp, inputs: Vec<String>, output: String },
-}
-
-impl Exec {
-    pub fn label(&self) -> &str {
-        match self {
-            Exec::Graph { label, .. } | Exec::Kernel { label, .. } => label,
-        }
-    }
-}
-
 pub(crate) struct Inner {
     pub backend: Backend,
     pub mode: Mode,
@@ -208,7 +141,7 @@ pub(crate) struct Inner {
     pub bins: usize,
     pub voxel_names: [String; 2],
     pub states: Vec<StateSpec>,
-    pub plan: Vec<Exec>,
+    pub plan: Plan,
     pub pool: rayon::ThreadPool,
     pub stream_options: StreamOptions,
     pub trace: bool,
@@ -230,43 +163,6 @@ pub struct Model {
 
 fn unsupported(msg: impl Into<String>) -> RuntimeError {
     RuntimeError::Unsupported(msg.into())
-}
-
-/// Adds every tensor of `wanted` that a node of `model` produces, and that is not an output
-/// yet, as a float output (shape left to the runtime); returns the names added.
-fn expose_outputs(model: &mut pb::ModelProto, wanted: &[String]) -> Vec<String> {
-    let Some(g) = model.graph.as_mut() else { return Vec::new() };
-    let produced: HashSet<&str> = g.node.iter().flat_map(|n| n.output.iter().map(String::as_str)).collect();
-    let present: HashSet<String> = g.output.iter().map(|o| o.name.clone()).collect();
-    let mut added = Vec::new();
-    for w in wanted {
-        if produced.contains(w.as_str()) && !present.contains(w) {
-            added.push(w.clone());
-        }
-    }
-    for a in &added {
-        g.output.push(tes_model::types::TypeInfo { elem_type: 1, shape: None }.to_value_info(a));
-        // A value_info of the same name would now duplicate the output's declaration.
-        g.value_info.retain(|v| &v.name != a);
-    }
-    added
-}
-
-fn add_subgraph_value_infos(pkg: &Package, proto: &mut pb::ModelProto) -> Result<()> {
-    let Some(g) = proto.graph.as_mut() else { return Ok(()) };
-    let mut known: HashSet<String> = g.input.iter().chain(&g.output).chain(&g.value_info).map(|v| v.name.clone()).collect();
-    for step in &pkg.manifest.plan {
-        if let Step::Subgraph { .. } = step {
-            let sub = pkg.subgraph_model(step)?;
-            let Some(sg) = sub.graph.as_ref() else { continue };
-            for vi in sg.value_info.iter().chain(&sg.input).chain(&sg.output) {
-                if tes_model::graph::static_shape(vi).is_some() && known.insert(vi.name.clone()) {
-                    g.value_info.push(vi.clone());
-                }
-            }
-        }
-    }
-    Ok(())
 }
 
 impl Model {
@@ -293,88 +189,8 @@ impl Model {
             Backend::Tract => None,
         }
         .map(|env| (env, intra));
-        let wanted: Vec<String> = named_intermediates(&m.config).iter().map(|s| s.to_string()).collect();
-        let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
-            let bytes = pkg.read_verified(file)?;
-            let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
-            let mut bytes = bytes;
-            if custom_ops && ort_config.is_none() {
-                // The fused graph carries few shapes; the subgraphs' value infos give tract
-                // the static shapes it needs to fold shape-dependent `If`s.
-                add_subgraph_value_infos(pkg, &mut proto)?;
-            }
-            if options.trace {
-                let added = expose_outputs(&mut proto, &wanted);
-                if !added.is_empty() {
-                    outputs.extend(added);
-                    bytes = tes_model::graph::encode_model(&proto);
-                }
-            }
-            Ok(match &ort_config {
-                Some((env, threads)) => Graph::Ort(OrtGraph::new(
-                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops },
-                    bytes,
-                    file.to_string(),
-                )?),
-                None => Graph::Tract(TractGraph::new(&proto, custom_ops, file.to_string())?),
-            })
-        };
-        let mut plan = Vec::new();
-        match options.mode {
-            Mode::Fused => {
-                let mut outputs: Vec<String> = m.outputs.iter().map(|o| o.name.clone()).collect();
-                let graph = make_graph(&m.fused_graph, true, &mut outputs)?;
-                let inputs = m.inputs.iter().map(|i| i.name.clone()).collect();
-                plan.push(Exec::Graph { label: m.fused_graph.clone(), graph, inputs, outputs });
-            }
-            Mode::Split => {
-                for step in &m.plan {
-                    match step {
-                        Step::Subgraph { file, inputs, outputs } => {
-                            let mut outputs = outputs.clone();
-                            let graph = make_graph(file, false, &mut outputs)?;
-                            plan.push(Exec::Graph { label: file.clone(), graph, inputs: inputs.clone(), outputs });
-                        }
-                        Step::Custom { name, domain, op_type, version, inputs, outputs } => {
-                            let op = CustomOp::parse(op_type)
-                                .filter(|_| domain == "tes" && *version == 1)
-                                .ok_or_else(|| unsupported(format!("custom step `{name}`: unknown operator {domain}::{op_type} v{version}")))?;
-                            if inputs.len() != op.arity() || outputs.len() != 1 {
-                                return Err(unsupported(format!(
-                                    "custom step `{name}` ({op_type}): {} inputs and {} outputs, expected {} and 1",
-                                    inputs.len(),
-                                    outputs.len(),
-                                    op.arity()
-                                )));
-                            }
-                            plan.push(Exec::Kernel {
-                                label: format!("{op_type}:{name}"),
-                                op,
-                                inputs: inputs.clone(),
-                                output: outputs[0].clone(),
-                            });
-                        }
-                    }
-                }
-            }
-        }
-        // Every tensor a step reads must be a graph input or an earlier step's output.
-        let mut known: HashSet<&str> = m.inputs.iter().map(|i| i.name.as_str()).collect();
-        for e in &plan {
-            let (ins, outs): (&[String], Vec<&str>) = match e {
-                Exec::Graph { inputs, outputs, .. } => (inputs, outputs.iter().map(String::as_str).collect()),
-                Exec::Kernel { inputs, output, .. } => (inputs, vec![output.as_str()]),
-            };
-            if let Some(missing) = ins.iter().find(|i| !known.contains(i.as_str())) {
-                return Err(RuntimeError::MissingTensor { step: e.label().into(), name: missing.clone() });
-            }
-            known.extend(outs);
-        }
-        for s in &m.states {
-            if !known.contains(s.output.as_str()) {
-                return Err(unsupported(format!("state output `{}` is produced by no step", s.output)));
-            }
-        }
+        let expose = if options.trace { named_intermediates(&m.config) } else { &[] };
+        let plan = Plan::compile(pkg, options.mode, ort_config, expose)?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(intra)
             .thread_name(|i| format!("tes-kernel-{i}"))
@@ -396,27 +212,6 @@ impl Model {
                 config: m.config.clone(),
             }),
         })
-    }
-
-    /// A new stream with zero state and the model's default stream options.
-    pub fn stream(&self) -> Stream {
-        Stream::new(self.clone(), self.inner.stream_options.clone())
-    }
-
-    /// [`Model::stream`], with its state and input buffers reserved fallibly: memory that is not
-    /// there is an error, not an abort.
-    pub fn try_stream(&self) -> Result<Stream> {
-        let inner = &self.inner;
-        let (b, h, w) = (inner.bins, inner.input.padded_height as usize, inner.input.padded_width as usize);
-        let state = inner.states.iter().map(|s| try_zeros(&s.shape, &s.input)).collect::<Result<Vec<_>>>()?;
-        let dims = [1, b as i64, h as i64, w as i64];
-        let voxels = [try_zeros(&dims, "voxel_left")?, try_zeros(&dims, "voxel_right")?];
-        Ok(Stream::with_buffers(self.clone(), inner.stream_options.clone(), state, voxels))
-    }
-
-    /// A new stream with its own options.
-    pub fn stream_with(&self, options: StreamOptions) -> Stream {
-        Stream::new(self.clone(), options)
     }
 
     pub fn backend(&self) -> Backend {
@@ -446,20 +241,11 @@ impl Model {
     }
     /// Labels of the plan's steps, in order (subgraph file names, `Op:node` for custom ops).
     pub fn step_labels(&self) -> Vec<String> {
-        self.inner.plan.iter().map(|e| e.label().to_string()).collect()
+        self.inner.plan.labels()
     }
     pub fn traced(&self) -> bool {
         self.inner.trace
     }
-}
-
-/// Compile-time proof of the thread-safety the docs promise.
-#[allow(dead_code)]
-fn assert_send_sync() {
-    fn is<T: Send + Sync>() {}
-    is::<Model>();
-    fn send<T: Send>() {}
-    send::<Stream>();
 }
 
 /// Zeros of `shape` (checked by `check_runnable`: non-negative, bounded), reserved fallibly.

@@ -1,27 +1,10 @@
 //! A stream: one stereo camera pair's carried state, stepped once per 50 ms window.
 
 use crate::error::{Result, RuntimeError};
-use crate::model::{zeros, CustomOp, Exec, Model};
+use crate::model::{try_zeros, zeros, Model, StreamOptions};
 use ndarray::{s, Array2, ArrayD, ArrayViewD, Axis, IxDyn};
 use std::collections::{BTreeMap, HashMap};
 use std::time::{Duration, Instant};
-use tes_kernels::shapes;
-
-/// Options of a stream.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct StreamOptions {
-    /// [`Stream::step_at`] resets the state when the time since the previous step exceeds this
-    /// (microseconds), or when time goes backwards; `None`: never. Default 200 ms: windows come
-    /// every 50 ms (MVSEC) or 100 ms (DSEC's 10 Hz), so a larger gap means dropped data, and
-    /// warping a state that old by one frame's flow would fuse stale costs.
-    pub max_gap_us: Option<i64>,
-}
-
-impl Default for StreamOptions {
-    fn default() -> Self {
-        StreamOptions { max_gap_us: Some(200_000) }
-    }
-}
 
 /// Every tensor of one step by name: the graph inputs (padded voxel grids, `prev_*` state),
 /// the outputs of every plan step, and (for a model loaded with `trace`) every named
@@ -180,7 +163,7 @@ impl Stream {
         for (spec, buf) in inner.states.iter().zip(self.state.iter_mut()) {
             store.insert(spec.input.clone(), std::mem::take(buf));
         }
-        let result = run_plan(inner, &mut store, &mut times);
+        let result = inner.plan.run(&inner.pool, &mut store, &mut times);
         // Inputs and the previous state go back to the stream whatever happened.
         for (name, buf) in inner.voxel_names.iter().zip(self.voxels.iter_mut()) {
             if let Some(v) = store.remove(name) {
@@ -286,97 +269,36 @@ fn check_voxel<'a>(
     Ok(v3)
 }
 
-fn get<'s>(store: &'s HashMap<String, ArrayD<f32>>, step: &str, name: &str) -> Result<&'s ArrayD<f32>> {
-    store.get(name).ok_or_else(|| RuntimeError::MissingTensor { step: step.into(), name: name.into() })
-}
-
-fn run_plan(
-    inner: &crate::model::Inner,
-    store: &mut HashMap<String, ArrayD<f32>>,
-    times: &mut Option<&mut Vec<(String, Duration)>>,
-) -> Result<()> {
-    for exec in &inner.plan {
-        let t0 = Instant::now();
-        match exec {
-            Exec::Graph { label, graph, inputs, outputs } => {
-                let ins: Vec<(&str, &ArrayD<f32>)> =
-                    inputs.iter().map(|n| get(store, label, n).map(|t| (n.as_str(), t))).collect::<Result<_>>()?;
-                let outs = graph.run(&ins, outputs)?;
-                for (n, t) in outputs.iter().zip(outs) {
-                    store.insert(n.clone(), t);
-                }
-            }
-            Exec::Kernel { label, op, inputs, output } => {
-                let ins: Vec<&ArrayD<f32>> = inputs.iter().map(|n| get(store, label, n)).collect::<Result<_>>()?;
-                let out = inner.pool.install(|| run_kernel(*op, &ins)).map_err(|source| RuntimeError::Kernel {
-                    step: label.clone(),
-                    op: op.name().into(),
-                    source,
-                })?;
-                store.insert(output.clone(), out);
-            }
-        }
-        if let Some(t) = times.as_deref_mut() {
-            t.push((exec.label().to_string(), t0.elapsed()));
-        }
+/// Streams are made by the model they run.
+impl Model {
+    /// A new stream with zero state and the model's default stream options.
+    pub fn stream(&self) -> Stream {
+        Stream::new(self.clone(), self.inner.stream_options.clone())
     }
-    Ok(())
-}
 
-fn dims(a: &ArrayD<f32>) -> Vec<i64> {
-    shapes::to_i64(a.shape())
-}
+    /// [`Model::stream`], with its state and input buffers reserved fallibly: memory that is not
+    /// there is an error, not an abort.
+    pub fn try_stream(&self) -> Result<Stream> {
+        let inner = &self.inner;
+        let (b, h, w) = (inner.bins, inner.input.padded_height as usize, inner.input.padded_width as usize);
+        let state = inner.states.iter().map(|s| try_zeros(&s.shape, &s.input)).collect::<Result<Vec<_>>>()?;
+        let dims = [1, b as i64, h as i64, w as i64];
+        let voxels = [try_zeros(&dims, "voxel_left")?, try_zeros(&dims, "voxel_right")?];
+        Ok(Stream::with_buffers(self.clone(), inner.stream_options.clone(), state, voxels))
+    }
 
-fn slice(a: &ArrayD<f32>) -> &[f32] {
-    // Every tensor in the store is built in standard layout (from_shape_vec / zeros / to_owned).
-    a.as_slice().expect("standard layout")
-}
-
-/// One `tes` operator on the Rust kernels, into a new output tensor.
-fn run_kernel(op: CustomOp, ins: &[&ArrayD<f32>]) -> std::result::Result<ArrayD<f32>, tes_kernels::KernelError> {
-    use tes_kernels::KernelError;
-    let arity = |n: usize| {
-        if ins.len() == n {
-            Ok(())
-        } else {
-            Err(KernelError::Arity { op: op.name(), expected: n, got: ins.len() })
-        }
-    };
-    match op {
-        CustomOp::SpatialWarp => {
-            arity(2)?;
-            let shape = shapes::spatial_warp(&dims(ins[0]), &dims(ins[1]))?;
-            let mut out = ArrayD::zeros(IxDyn(&shape));
-            tes_kernels::spatial_warp(slice(ins[0]), shape, slice(ins[1]), out.as_slice_mut().expect("fresh"))?;
-            Ok(out)
-        }
-        CustomOp::CostVolumeWarp => {
-            arity(2)?;
-            let shape = shapes::cost_volume_warp(&dims(ins[0]), &dims(ins[1]))?;
-            let mut out = ArrayD::zeros(IxDyn(&shape));
-            tes_kernels::cost_volume_warp(slice(ins[0]), shape, slice(ins[1]), out.as_slice_mut().expect("fresh"))?;
-            Ok(out)
-        }
-        CustomOp::Entropy => {
-            arity(1)?;
-            let shape = shapes::entropy(&dims(ins[0]))?;
-            let mut out = ArrayD::zeros(IxDyn(&shapes::entropy_output(shape)));
-            tes_kernels::entropy(slice(ins[0]), shape, out.as_slice_mut().expect("fresh"))?;
-            Ok(out)
-        }
-        CustomOp::EntropyFusion => {
-            arity(3)?;
-            let shape = shapes::entropy_fusion(&dims(ins[0]), &dims(ins[1]), &dims(ins[2]))?;
-            let mut out = ArrayD::zeros(IxDyn(&shape));
-            tes_kernels::entropy_fusion(slice(ins[0]), slice(ins[1]), shape, slice(ins[2]), out.as_slice_mut().expect("fresh"))?;
-            Ok(out)
-        }
-        CustomOp::DisparityRegression => {
-            arity(1)?;
-            let shape = shapes::disparity_regression(&dims(ins[0]))?;
-            let mut out = ArrayD::zeros(IxDyn(&shapes::disparity_regression_output(shape)));
-            tes_kernels::disparity_regression(slice(ins[0]), shape, out.as_slice_mut().expect("fresh"))?;
-            Ok(out)
-        }
+    /// A new stream with its own options.
+    pub fn stream_with(&self, options: StreamOptions) -> Stream {
+        Stream::new(self.clone(), options)
     }
 }
+
+/// Compile-time proof of the thread-safety the docs promise.
+#[allow(dead_code)]
+fn assert_send_sync() {
+    fn is<T: Send + Sync>() {}
+    is::<Model>();
+    fn send<T: Send>() {}
+    send::<Stream>();
+}
+

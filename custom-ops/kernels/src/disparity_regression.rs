@@ -36,14 +36,7 @@ pub fn disparity_regression(logits: &[f32], logits_shape: [usize; 5], out: &mut 
 }
 
 fn simd_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    crate::cpu::level() >= crate::cpu::Level::Avx2
 }
 
 fn run(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32], simd: bool) -> Result<(), KernelError> {
@@ -53,7 +46,7 @@ fn run(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32], simd: bool) ->
             op: "DisparityRegression",
             input: "logits",
             expected: format!("[{n}, 1, {d}, {h}, {w}]"),
-            got: crate::shapes::to_i64(&logits_shape),
+            got: crate::operators::to_i64(&logits_shape),
         });
     }
     check_len("DisparityRegression logits", element_count(&logits_shape)?, logits.len())?;
@@ -307,6 +300,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2 + FMA")]
     fn vector_and_scalar_paths_agree() {
         // 12 levels, 300 output pixels per row (a 4-lane tail), NaN and +-inf logits. (Huge
         // finite logits are left out: there the rounding of the interpolation, which differs

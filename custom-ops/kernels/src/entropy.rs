@@ -29,7 +29,7 @@ pub fn entropy(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32]) -> Res
             op: "Entropy",
             input: "logits",
             expected: format!("[{n}, 1, {d}, {h}, {w}]"),
-            got: crate::shapes::to_i64(&logits_shape),
+            got: crate::operators::to_i64(&logits_shape),
         });
     }
     let total = element_count(&logits_shape)?;
@@ -61,7 +61,7 @@ pub fn entropy(logits: &[f32], logits_shape: [usize; 5], out: &mut [f32]) -> Res
 fn entropy_block(volume: &[f32], d: usize, plane: usize, start: usize, out: &mut [f32]) {
     assert!(out.len() <= BLOCK && (d - 1) * plane + start + out.len() <= volume.len());
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
+    if crate::cpu::level() >= crate::cpu::Level::Avx512 {
         // SAFETY: AVX-512F is present; every plane's pixels `start .. start + len` are in
         // `volume` (asserted above).
         return unsafe { entropy_block_avx512(volume, d, plane, start, out) };
@@ -282,10 +282,9 @@ mod tests {
 
     #[test]
     #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx512), ignore = "not run: this CPU has no AVX-512")]
     fn vector_exp_and_ln_are_accurate() {
-        if !std::is_x86_feature_detected!("avx512f") {
-            return;
-        }
+        assert!(crate::cpu::level() >= crate::cpu::Level::Avx512, "built on a CPU with AVX-512: rebuild");
         use std::arch::x86_64::*;
         let lanes = |f: &dyn Fn(__m512) -> __m512, x: [f32; 16]| {
             let mut out = [0.0f32; 16];
@@ -313,10 +312,9 @@ mod tests {
 
     #[test]
     #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2 + FMA")]
     fn avx2_exp_is_accurate() {
-        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
-            return;
-        }
+        assert!(crate::cpu::level() >= crate::cpu::Level::Avx2, "built on a CPU with AVX2: rebuild");
         use std::arch::x86_64::*;
         for i in 0..800 {
             let x: [f32; 8] = std::array::from_fn(|j| -88.0 * ((i * 8 + j) as f32 / 6400.0));
@@ -357,6 +355,8 @@ mod tests {
     }
 
     #[test]
+    // Entropy's only vector path is AVX-512's: elsewhere `entropy` is the scalar path itself.
+    #[cfg_attr(not(tes_host_avx512), ignore = "not run: this CPU has no AVX-512")]
     fn vector_and_scalar_paths_agree() {
         // 300 pixels (a full 256 block, then 44: a 16-lane tail of 12), D = 9, with -inf, NaN,
         // +inf and huge logits in a few columns.

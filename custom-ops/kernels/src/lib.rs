@@ -12,8 +12,9 @@
 //! | [`entropy_fusion`] | Sec. 3.3, weighted sum of the cost volumes | `cost`, `warped_cost [N,C,D,H,W]`, `w [N,2,H,W]` -> `[N,C,D,H,W]` |
 //! | [`disparity_regression`] | Sec. 3.1 / Table B1 Output2, trilinear upsampling by 4 and soft argmin | `logits [N,1,d,h,w]` -> `[N,4h,4w]` |
 //!
-//! [`shapes::OPERATORS`] lists each operator's name and inputs; the model checker, the
-//! runtime and the adapters read it.
+//! [`operators::OPERATORS`] is the one description of each operator (name, version, inputs,
+//! the dimensions that must agree, the output-shape rule, the kernel); the model checker, the
+//! runtime's split mode and the ONNX Runtime, tract and Python-onnxruntime adapters read it.
 //!
 //! Every kernel takes plain row-major `f32` slices plus the shape of its first input, checks
 //! every length against that shape ([`KernelError`] on a mismatch, never a panic), and writes
@@ -21,12 +22,13 @@
 //! their band buffers per thread, reused between calls: about 1 MB per thread for a
 //! DSEC-size CostVolumeWarp). Work is split over planes or bands of rows, run by the calling
 //! thread and the other threads of rayon's current pool (the global one, or whatever pool the
-//! caller installs; `parallel`). The inner loops have AVX-512 and AVX2 versions,
-//! chosen at run time, and a portable one; the warps' versions give the same bits (`gather`).
+//! caller installs; `parallel`). The inner loops have AVX-512 and AVX2 versions, chosen at
+//! run time from [`cpu::level`] (detected once), and a portable one; the warps' versions give
+//! the same bits (`gather`).
 //!
-//! The runtimes' adapters see shapes of any rank; the functions in [`shapes`] validate those
-//! and give the output shape, so that ONNX Runtime, tract and Python onnxruntime refuse the same
-//! inputs with the same message.
+//! The runtimes' adapters see shapes of any rank; [`operators::OpSignature::check`] validates
+//! those and gives the output shape, so that ONNX Runtime, tract and Python onnxruntime refuse
+//! the same inputs with the same message.
 //!
 //! # Non-finite and out-of-range inputs
 //!
@@ -46,13 +48,14 @@
 //!   subtracted); a NaN or `+inf` logit a pixel reads makes its disparity NaN.
 
 mod cost_volume_warp;
+pub mod cpu;
 mod disparity_regression;
 mod entropy;
 mod entropy_fusion;
 mod error;
 mod gather;
 mod parallel;
-pub mod shapes;
+pub mod operators;
 mod spatial_warp;
 
 pub use cost_volume_warp::cost_volume_warp;

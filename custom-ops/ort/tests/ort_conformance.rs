@@ -7,7 +7,7 @@ mod common;
 
 use ort::session::Session;
 use ort::value::Tensor;
-use testdata::{Array, OPS, arr, assert_close, cases, crop, load};
+use testdata::{Array, arr, assert_close, cases, crop, load};
 
 fn session(name: &str) -> ort::Result<Session> {
     common::session(&testdata::dir(), name)
@@ -26,7 +26,8 @@ fn run(session: &mut Session, inputs: &[(&str, &Array)], out_name: &str) -> ort:
 
 #[test]
 fn torch_vectors_through_ort() {
-    for (op, inputs) in OPS {
+    for (op, inputs, _) in testdata::ops() {
+        let op = op.as_str();
         let v = load(op);
         let mut s = session(&format!("single_{op}.onnx")).unwrap();
         for k in cases(&v) {

@@ -13,32 +13,30 @@
 //! domain `tes` (and that the model imports `tes` version 1 or later) and refuses anything else. At load
 //! each node becomes an inference-rule expansion (shape and type propagation) that wires a typed
 //! op; the typed op checks shapes and float32 type again on every evaluation, against the same
-//! rules as ONNX Runtime ([`tes_kernels::shapes`]), and returns a tract error on a mismatch.
+//! rules as ONNX Runtime, and returns a tract error on a mismatch. Names, ranks, rules and
+//! kernels all come from the operator table, [`tes_kernels::operators::OPERATORS`].
 
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
+use tes_kernels::KernelError;
+use tes_kernels::operators::{OPERATORS, OpSignature, OutputDim, to_i64};
 use tract_onnx::tract_hir::internal::*;
 
 /// Domain of the custom nodes.
 pub const DOMAIN: &str = "tes";
-/// Version of the domain in which these ops are defined (models may import a later one).
-pub const DOMAIN_VERSION: i64 = 1;
 
-/// Registers `SpatialWarp`, `CostVolumeWarp`, `Entropy`, `EntropyFusion` and
-/// `DisparityRegression` (domain `tes`).
+/// Registers every operator of the table (domain `tes`).
 pub fn register(onnx: &mut tract_onnx::Onnx) {
-    onnx.op_register.insert("SpatialWarp", |ctx, node| build(ctx, node, TesOp::SpatialWarp));
-    onnx.op_register.insert("CostVolumeWarp", |ctx, node| build(ctx, node, TesOp::CostVolumeWarp));
-    onnx.op_register.insert("Entropy", |ctx, node| build(ctx, node, TesOp::Entropy));
-    onnx.op_register.insert("EntropyFusion", |ctx, node| build(ctx, node, TesOp::EntropyFusion));
-    onnx.op_register.insert("DisparityRegression", |ctx, node| build(ctx, node, TesOp::DisparityRegression));
+    for op in OPERATORS {
+        // The register takes plain fn pointers: each entry looks its signature up by op type.
+        onnx.op_register.insert(op.name, build);
+    }
 }
 
-fn build(
-    ctx: &ParsingContext,
-    node: &NodeProto,
-    op: TesOp,
-) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+fn build(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let Some(op) = tes_kernels::operators::operator(&node.op_type) else {
+        bail!("node {:?}: {} is not a tes operator", node.name, node.op_type);
+    };
     if node.domain != DOMAIN {
         bail!(
             "node {:?}: op type {} is registered for domain {DOMAIN:?} only, this node is in domain {:?}",
@@ -50,128 +48,46 @@ fn build(
     // ONNX since-version rule (as ONNX Runtime applies it): an op defined in version 1 stays
     // valid in later versions of its domain until redefined.
     let version = ctx.model.opset_import.iter().find(|o| o.domain == DOMAIN).map(|o| o.version);
-    if !matches!(version, Some(v) if v >= DOMAIN_VERSION) {
-        bail!("node {:?}: the model must import domain {DOMAIN:?} version {DOMAIN_VERSION} or later, it imports {version:?}", node.name);
+    if !matches!(version, Some(v) if v >= op.since_version) {
+        bail!(
+            "node {:?}: the model must import domain {DOMAIN:?} version {} or later, it imports {version:?}",
+            node.name,
+            op.since_version
+        );
     }
     if !node.attribute.is_empty() {
         bail!("node {:?}: {} takes no attributes", node.name, node.op_type);
     }
-    Ok((expand(TesExpansion(op)), vec![]))
+    Ok((expand(TesExpansion(TesOp(op))), vec![]))
 }
 
-/// One of the five operators; the same value is the inference expansion and the typed op.
+/// An operator of the table; the same value is the inference expansion and the typed op.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum TesOp {
-    /// [`tes_kernels::spatial_warp`] (Eq. 1).
-    SpatialWarp,
-    /// [`tes_kernels::cost_volume_warp`] (Eq. 2-3).
-    CostVolumeWarp,
-    /// [`tes_kernels::entropy`] (Eq. 4).
-    Entropy,
-    /// [`tes_kernels::entropy_fusion`] (Sec. 3.3).
-    EntropyFusion,
-    /// [`tes_kernels::disparity_regression`] (Sec. 3.1, Table B1 Output2).
-    DisparityRegression,
-}
+pub struct TesOp(pub &'static OpSignature);
 
 impl TesOp {
-    fn op_name(self) -> &'static str {
-        match self {
-            TesOp::SpatialWarp => "SpatialWarp",
-            TesOp::CostVolumeWarp => "CostVolumeWarp",
-            TesOp::Entropy => "Entropy",
-            TesOp::EntropyFusion => "EntropyFusion",
-            TesOp::DisparityRegression => "DisparityRegression",
-        }
-    }
-
-    /// The operator's entry in tes-kernels' table.
-    fn signature(self) -> &'static tes_kernels::shapes::OpSignature {
-        tes_kernels::shapes::operator(self.op_name()).expect("every TesOp is in tes_kernels::shapes::OPERATORS")
-    }
-
-    fn arity(self) -> usize {
-        self.signature().arity()
-    }
-
-    /// Rank of input `i`.
-    fn rank(self, i: usize) -> usize {
-        self.signature().inputs[i].1
-    }
-
-    /// Name of input `i`.
     fn input_name(self, i: usize) -> &'static str {
-        self.signature().inputs[i].0
-    }
-
-    /// `(input, axis, input, axis)` pairs that must agree, and `(input, axis, size)` fixed sizes.
-    #[allow(clippy::type_complexity)]
-    fn constraints(self) -> (&'static [(usize, usize, usize, usize)], &'static [(usize, usize, i64)]) {
-        match self {
-            TesOp::SpatialWarp => (&[(0, 0, 1, 0), (0, 2, 1, 2), (0, 3, 1, 3)], &[(1, 1, 2)]),
-            TesOp::CostVolumeWarp => (&[(0, 0, 1, 0), (0, 3, 1, 2), (0, 4, 1, 3)], &[(1, 1, 4)]),
-            TesOp::Entropy | TesOp::DisparityRegression => (&[], &[(0, 1, 1)]),
-            TesOp::EntropyFusion => (
-                &[(0, 0, 1, 0), (0, 1, 1, 1), (0, 2, 1, 2), (0, 3, 1, 3), (0, 4, 1, 4), (0, 0, 2, 0), (0, 3, 2, 2), (0, 4, 2, 3)],
-                &[(2, 1, 2)],
-            ),
-        }
+        self.0.inputs[i].0
     }
 
     fn run(self, inputs: &[&Tensor]) -> TractResult<Tensor> {
-        if inputs.len() != self.arity() {
-            bail!(tes_kernels::KernelError::Arity { op: self.op_name(), expected: self.arity(), got: inputs.len() });
+        let op = self.0;
+        if inputs.len() != op.arity() {
+            bail!(KernelError::Arity { op: op.name, expected: op.arity(), got: inputs.len() });
         }
         let mut slices: TVec<&[f32]> = tvec![];
         for (i, t) in inputs.iter().enumerate() {
             if t.datum_type() != f32::datum_type() {
-                bail!(tes_kernels::KernelError::DataType {
-                    op: self.op_name(),
-                    input: self.input_name(i),
-                    got: format!("{:?}", t.datum_type()),
-                });
+                bail!(KernelError::DataType { op: op.name, input: self.input_name(i), got: format!("{:?}", t.datum_type()) });
             }
             slices.push(t.try_as_plain_ram()?.as_slice::<f32>()?);
         }
-        let shape = |i: usize| tes_kernels::shapes::to_i64(inputs[i].shape());
-        match self {
-            TesOp::SpatialWarp => {
-                let s = tes_kernels::shapes::spatial_warp(&shape(0), &shape(1))?;
-                let mut out = Tensor::zero::<f32>(&s)?;
-                tes_kernels::spatial_warp(slices[0], s, slices[1], out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
-                Ok(out)
-            }
-            TesOp::CostVolumeWarp => {
-                let s = tes_kernels::shapes::cost_volume_warp(&shape(0), &shape(1))?;
-                let mut out = Tensor::zero::<f32>(&s)?;
-                tes_kernels::cost_volume_warp(slices[0], s, slices[1], out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
-                Ok(out)
-            }
-            TesOp::Entropy => {
-                let s = tes_kernels::shapes::entropy(&shape(0))?;
-                let mut out = Tensor::zero::<f32>(&tes_kernels::shapes::entropy_output(s))?;
-                tes_kernels::entropy(slices[0], s, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
-                Ok(out)
-            }
-            TesOp::DisparityRegression => {
-                let s = tes_kernels::shapes::disparity_regression(&shape(0))?;
-                let mut out = Tensor::zero::<f32>(&tes_kernels::shapes::disparity_regression_output(s))?;
-                tes_kernels::disparity_regression(slices[0], s, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
-                Ok(out)
-            }
-            TesOp::EntropyFusion => {
-                let s = tes_kernels::shapes::entropy_fusion(&shape(0), &shape(1), &shape(2))?;
-                let mut out = Tensor::zero::<f32>(&s)?;
-                tes_kernels::entropy_fusion(
-                    slices[0],
-                    slices[1],
-                    s,
-                    slices[2],
-                    out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?,
-                )?;
-                Ok(out)
-            }
-        }
+        let shapes: TVec<Vec<i64>> = inputs.iter().map(|t| to_i64(t.shape())).collect();
+        let shapes: TVec<&[i64]> = shapes.iter().map(|s| &**s).collect();
+        let call = op.check(&shapes)?;
+        let mut out = Tensor::zero::<f32>(&call.output_shape)?;
+        call.run(&slices, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
+        Ok(out)
     }
 }
 
@@ -181,7 +97,7 @@ struct TesExpansion(TesOp);
 
 impl Expansion for TesExpansion {
     fn name(&self) -> StaticName {
-        self.0.op_name().into()
+        self.0.0.name.into()
     }
 
     fn rules<'r, 'p: 'r, 's: 'r>(
@@ -190,46 +106,34 @@ impl Expansion for TesExpansion {
         inputs: &'p [TensorProxy],
         outputs: &'p [TensorProxy],
     ) -> InferenceResult {
-        let op = self.0;
+        let op = self.0.0;
         check_input_arity(inputs, op.arity())?;
         check_output_arity(outputs, 1)?;
-        for (i, input) in inputs.iter().enumerate() {
+        for (input, &(_, rank)) in inputs.iter().zip(op.inputs) {
             s.equals(&input.datum_type, f32::datum_type())?;
-            s.equals(&input.rank, op.rank(i) as i64)?;
+            s.equals(&input.rank, rank as i64)?;
         }
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
-        let (same, fixed) = op.constraints();
-        for &(a, ax, b, bx) in same {
+        for &((a, ax), (b, bx)) in op.same {
             s.equals(&inputs[a].shape[ax], &inputs[b].shape[bx])?;
         }
         // A fixed size is checked only once the dimension is a number: equating it to a symbol
         // (`flow_K` in an exported graph) fails analysis, and a symbol is checked at evaluation.
-        for &(i, ax, size) in fixed {
-            s.given(&inputs[i].shape[ax], move |_, d: TDim| {
-                match d.to_i64() {
-                    Ok(d) if d != size => bail!(
-                        "{}: dimension {ax} of `{}` must be {size}, got {d}",
-                        op.op_name(),
-                        op.input_name(i)
-                    ),
-                    _ => Ok(()),
-                }
+        for &((i, ax), size) in op.fixed {
+            let input = op.inputs[i].0;
+            s.given(&inputs[i].shape[ax], move |_, d: TDim| match d.to_i64() {
+                Ok(d) if d != size as i64 => bail!("{}: dimension {ax} of `{input}` must be {size}, got {d}", op.name),
+                _ => Ok(()),
             })?;
         }
-        if op == TesOp::Entropy {
-            s.equals(&outputs[0].rank, 4)?;
-            for (o, i) in [(0, 0), (1, 1), (2, 3), (3, 4)] {
-                s.equals(&outputs[0].shape[o], &inputs[0].shape[i])?;
+        s.equals(&outputs[0].rank, op.output_rank() as i64)?;
+        for (o, &dim) in op.output_dims.iter().enumerate() {
+            match dim {
+                OutputDim::Of((i, ax)) => s.equals(&outputs[0].shape[o], &inputs[i].shape[ax])?,
+                OutputDim::Times((i, ax), k) => {
+                    s.given(&inputs[i].shape[ax], move |s, d: TDim| s.equals(&outputs[0].shape[o], d * k as i64))?
+                }
             }
-        } else if op == TesOp::DisparityRegression {
-            s.equals(&outputs[0].rank, 3)?;
-            s.equals(&outputs[0].shape[0], &inputs[0].shape[0])?;
-            s.given_2(&inputs[0].shape[3], &inputs[0].shape[4], move |s, h, w| {
-                s.equals(&outputs[0].shape[1], h * 4)?;
-                s.equals(&outputs[0].shape[2], w * 4)
-            })?;
-        } else {
-            s.equals(&outputs[0].shape, &inputs[0].shape)?;
         }
         Ok(())
     }
@@ -241,7 +145,7 @@ impl Expansion for TesExpansion {
 
 impl Op for TesOp {
     fn name(&self) -> StaticName {
-        format!("tes.{}", self.op_name()).into()
+        format!("tes.{}", self.0.name).into()
     }
 
     op_as_typed_op!();
@@ -260,52 +164,29 @@ impl TypedOp for TesOp {
     as_op!();
 
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let op = *self;
+        let op = self.0;
         if inputs.len() != op.arity() {
-            bail!(tes_kernels::KernelError::Arity { op: op.op_name(), expected: op.arity(), got: inputs.len() });
+            bail!(KernelError::Arity { op: op.name, expected: op.arity(), got: inputs.len() });
         }
         for (i, fact) in inputs.iter().enumerate() {
             if fact.datum_type != f32::datum_type() {
-                bail!(tes_kernels::KernelError::DataType {
-                    op: op.op_name(),
-                    input: op.input_name(i),
-                    got: format!("{:?}", fact.datum_type),
-                });
-            }
-            let rank = op.rank(i);
-            if fact.rank() != rank {
-                bail!("{}: input `{}` must have rank {rank}, got {:?}", op.op_name(), op.input_name(i), fact.shape);
+                bail!(KernelError::DataType { op: op.name, input: self.input_name(i), got: format!("{:?}", fact.datum_type) });
             }
         }
-        let (same, fixed) = op.constraints();
-        for &(a, ax, b, bx) in same {
-            let (da, db) = (&inputs[a].shape[ax], &inputs[b].shape[bx]);
-            // Symbolic dimensions are checked again, concretely, at evaluation.
-            if let (Ok(da), Ok(db)) = (da.to_i64(), db.to_i64()) {
-                if da == db {
-                    continue;
-                }
-                bail!(
-                    "{}: dimension {ax} of `{}` ({da}) must equal dimension {bx} of `{}` ({db})",
-                    op.op_name(),
-                    op.input_name(a),
-                    op.input_name(b)
-                );
-            }
-        }
-        for &(i, ax, size) in fixed {
-            if inputs[i].shape[ax].to_i64().is_ok_and(|d| d != size) {
-                bail!("{}: dimension {ax} of `{}` must be {size}, got {:?}", op.op_name(), op.input_name(i), inputs[i].shape);
-            }
-        }
-        let s = &inputs[0].shape;
-        let shape: TVec<TDim> = if op == TesOp::Entropy {
-            tvec![s[0].clone(), s[1].clone(), s[3].clone(), s[4].clone()]
-        } else if op == TesOp::DisparityRegression {
-            tvec![s[0].clone(), s[3].clone() * 4, s[4].clone() * 4]
-        } else {
-            inputs[0].shape.iter().cloned().collect()
-        };
+        // The table's rules on the dimensions that are numbers; a symbolic one is -1 here and
+        // is checked again, concretely, at evaluation.
+        let known: TVec<Vec<i64>> =
+            inputs.iter().map(|f| f.shape.iter().map(|d| d.to_i64().unwrap_or(-1)).collect()).collect();
+        let known: TVec<&[i64]> = known.iter().map(|s| &**s).collect();
+        op.infer(&known)?;
+        let shape: TVec<TDim> = op
+            .output_dims
+            .iter()
+            .map(|&d| match d {
+                OutputDim::Of((i, ax)) => inputs[i].shape[ax].clone(),
+                OutputDim::Times((i, ax), k) => inputs[i].shape[ax].clone() * k as i64,
+            })
+            .collect();
         Ok(tvec!(f32::fact(&*shape)))
     }
 }

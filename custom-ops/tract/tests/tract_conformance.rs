@@ -4,7 +4,7 @@
 #[path = "../../testdata.rs"]
 mod testdata;
 
-use testdata::{Array, OPS, arr, assert_close, cases, crop, load};
+use testdata::{Array, arr, assert_close, cases, crop, load};
 use tract_onnx::prelude::*;
 
 fn onnx() -> tract_onnx::Onnx {
@@ -31,7 +31,8 @@ fn run(model: &Arc<TypedRunnableModel>, inputs: &[&Array]) -> TractResult<TVec<A
 
 #[test]
 fn torch_vectors_through_tract() {
-    for (op, inputs) in OPS {
+    for (op, inputs, _) in testdata::ops() {
+        let op = op.as_str();
         let v = load(op);
         let m = model(&format!("single_{op}.onnx")).unwrap();
         for k in cases(&v) {
