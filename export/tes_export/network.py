@@ -171,6 +171,8 @@ class Hourglass(nn.Module):
 
     def __init__(self, cfg: TESConfig, kind: str):
         super().__init__()
+        if kind not in ("first", "second", "final"):
+            raise ValueError(f"hourglass kind {kind!r}: expected first, second or final")
         c, ch = cfg.cost_channels, cfg.hourglass_channels
         self.kind = kind
         self.down = conv_bn_3d(c, ch, 7, stride=3)
@@ -185,15 +187,12 @@ class Hourglass(nn.Module):
     def forward(self, x, base, prev=None):
         """``base``: 3D-Conv2 (added after the deconv); ``prev``: (s1, s3) of the first hourglass."""
         s0 = self.down(x)
-        if self.kind == "final":
-            s1 = self.inner1(s0)
-            s3 = F.relu(self.inner2(s1) + s1)
-        elif self.kind == "first":
-            s1 = self.inner1(s0)
-            s3 = F.relu(self.inner2(s1) + s1)
-        else:  # second: Stack1-1 adds Stack0-3, Stack1-3 adds Stack0-1
+        if self.kind == "second":  # Stack1-1 adds Stack0-3, Stack1-3 adds Stack0-1
             s1 = F.relu(self.inner1(s0) + prev[1])
             s3 = F.relu(self.inner2(s1) + prev[0])
+        else:  # first and final: the residual inside the hourglass only
+            s1 = self.inner1(s0)
+            s3 = F.relu(self.inner2(s1) + s1)
         out = F.relu(self.up(s3) + base)
         return out, (s1, s3)
 

@@ -412,7 +412,7 @@ impl Batch {
     unsafe fn prepare(&mut self, f: &Frame, t: &[i64], x: &[f32], y: &[f32], p: &[i8]) {
         use std::arch::x86_64::*;
         assert!(t.len() == LANES && x.len() == LANES && y.len() == LANES && p.len() == LANES);
-        // SAFETY (whole block): every slice holds LANES elements (asserted), the stores go to
+        // SAFETY: (the whole block) every slice holds LANES elements (asserted), the stores go to
         // this batch's arrays of LANES (4 LANES) elements.
         unsafe {
             // The events 32 batches ahead: the ring's random misses leave the hardware

@@ -193,7 +193,7 @@ unsafe fn soft_argmin_avx2(
         assert!(level * stride + x + LANES <= cols.len());
         cols.as_ptr().wrapping_add(level * stride + x)
     };
-    // SAFETY (whole block): every load reads 8 values checked to be in `cols` (`at`) or in
+    // SAFETY: (the whole block) every load reads 8 values checked to be in `cols` (`at`) or in
     // `upsampled` (asserted), every store writes into `upsampled` or `disp`.
     unsafe {
         let mut max = _mm256_set1_ps(f32::NEG_INFINITY);
@@ -212,7 +212,7 @@ unsafe fn soft_argmin_avx2(
         for k in 0..taps_d.len() {
             let z = _mm256_sub_ps(_mm256_loadu_ps(upsampled.as_ptr().add(k * LANES)), max);
             // max(Z_MIN, z) is z when z is NaN: NaN stays NaN.
-            let e = crate::entropy::exp_le0_avx2(_mm256_max_ps(z_min, z));
+            let e = crate::entropy::avx2::exp_le0_avx2(_mm256_max_ps(z_min, z));
             s = _mm256_add_ps(s, e);
             sd = _mm256_fmadd_ps(_mm256_set1_ps(k as f32), e, sd);
         }

@@ -96,6 +96,7 @@ pub(crate) struct DisjointOut {
 // SAFETY: tasks write disjoint indices (each kernel's contract with `slice`), and the
 // buffer outlives the parallel loop, which borrows it mutably through `new`.
 unsafe impl Send for DisjointOut {}
+// SAFETY: as for `Send`: shared use only ever writes disjoint indices.
 unsafe impl Sync for DisjointOut {}
 
 impl DisjointOut {

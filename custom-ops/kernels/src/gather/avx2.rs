@@ -9,7 +9,7 @@ impl TapRun {
         let n = out.len();
         let mut k = 0;
         while k + 8 <= n {
-            // SAFETY (whole block): k + 8 <= n = every array's length; the gathered indices are
+            // SAFETY: (the whole block) k + 8 <= n = every array's length; the gathered indices are
             // in the plane (the caller's contract).
             unsafe {
                 let inside = _mm256_cvtepu8_epi32(_mm_loadl_epi64(self.inside.as_ptr().add(k).cast()));
@@ -39,7 +39,7 @@ pub(super) unsafe fn lerp_avx2(values: &[f32], lo: &[u32], upper: usize, frac: &
     let n = out.len();
     let mut k = 0;
     while k + 8 <= n {
-        // SAFETY (whole block): k + 8 <= n; indices in range (the caller's contract).
+        // SAFETY: (the whole block) k + 8 <= n; indices in range (the caller's contract).
         unsafe {
             let i = _mm256_loadu_si256(lo.as_ptr().add(k).cast());
             let f = _mm256_loadu_ps(frac.as_ptr().add(k));

@@ -32,7 +32,7 @@ impl TapRun {
             let lanes = (n - k).min(LANES);
             let lm = lane_mask(lanes);
             let i = first + k;
-            // SAFETY (whole block): lanes `lm` of pixels `i ..` are in the flow planes and
+            // SAFETY: (the whole block) lanes `lm` of pixels `i ..` are in the flow planes and
             // of entries `k ..` in the run's arrays (sized `n` above); masked-off lanes are
             // neither read nor written.
             unsafe {
@@ -202,7 +202,7 @@ impl TapRun {
         for block in (0..count).step_by(PLANE_BLOCK).map(|q| q..(q + PLANE_BLOCK).min(count)) {
             for (g, rows_at) in self.groups.iter().zip(&self.rows_at) {
                 let (k, lm) = (g.start as usize, g.lanes);
-                // SAFETY (whole block): lanes `lm` of entries `k ..` are in the run's arrays and
+                // SAFETY: (the whole block) lanes `lm` of entries `k ..` are in the run's arrays and
                 // in each output run; gathered indices are in a plane; a window's rows were
                 // checked against a plane's length when the group was built.
                 unsafe {
@@ -295,7 +295,7 @@ impl LerpRun {
                 let lanes = if k == 0 && first > 0 { first.min(band) } else { LANES.min(band - k) };
                 let lm = lane_mask(lanes);
                 let e = p * band + k;
-                // SAFETY (whole block): lanes `lm` of entries `e ..` are in `coords` and the
+                // SAFETY: (the whole block) lanes `lm` of entries `e ..` are in `coords` and the
                 // run's arrays (sized `n` above); masked-off lanes are not touched.
                 unsafe {
                     let c = _mm512_maskz_loadu_ps(lm, coords.as_ptr().add(e));
@@ -356,7 +356,7 @@ impl LerpRun {
         }
         for g in groups {
             let (e, lm) = (g.start as usize, g.lanes);
-            // SAFETY (whole block): lanes `lm` of entries `e ..` are in the run and, less
+            // SAFETY: (the whole block) lanes `lm` of entries `e ..` are in the run and, less
             // `p * band`, in `out`; the values read are those of the lanes' planes (window
             // rows between their lowest and highest plane + 1), in `values` (the caller's check).
             unsafe {

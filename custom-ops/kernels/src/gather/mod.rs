@@ -306,6 +306,7 @@ impl LerpRun {
             // `values` (checked above against the run's largest index), whose length fits i32.
             #[cfg(target_arch = "x86_64")]
             Level::Avx512 => unsafe { self.lerp_avx512(p, values, out, stream) },
+            // SAFETY: as above, for AVX2 and FMA.
             #[cfg(target_arch = "x86_64")]
             Level::Avx2 => unsafe { avx2::lerp_avx2(values, &self.lo[range.clone()], band, &self.frac[range], out) },
             _ => {
