@@ -40,7 +40,7 @@ impl std::str::FromStr for Backend {
 /// Options of a stream.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StreamOptions {
-    /// [`Stream::step_at`] resets the state when the time since the previous step exceeds this
+    /// [`Stream::step_at`](crate::Stream::step_at) resets the state when the time since the previous step exceeds this
     /// (microseconds), or when time goes backwards; `None`: never. Default 200 ms: windows come
     /// every 50 ms (MVSEC) or 100 ms (DSEC's 10 Hz), so a larger gap means dropped data, and
     /// warping a state that old by one frame's flow would fuse stale costs.
@@ -67,7 +67,7 @@ pub struct ModelOptions {
     /// The ONNX Runtime shared library; `None`: `ORT_DYLIB_PATH`.
     pub ort_library: Option<PathBuf>,
     /// Also make every named intermediate of docs/contract.md available to
-    /// [`Stream::step_traced`] (extra graph outputs; a little slower).
+    /// [`Stream::step_traced`](crate::Stream::step_traced) (extra graph outputs; a little slower).
     pub trace: bool,
     /// Defaults of the streams this model creates.
     pub stream: StreamOptions,
@@ -152,7 +152,7 @@ pub(crate) struct Inner {
 /// A model package compiled for one backend and mode.
 ///
 /// `Model` is `Send + Sync` and cheap to clone (an `Arc`): load it once and create one
-/// [`Stream`] per camera pair, on any thread. Each stream owns its state and input buffers;
+/// [`Stream`](crate::Stream) per camera pair, on any thread. Each stream owns its state and input buffers;
 /// the model's graphs are shared: a tract plan runs concurrently from many threads as it is, an
 /// ONNX Runtime graph keeps a pool of sessions and a run checks one out (so M threads use at
 /// most M sessions per graph).
