@@ -2,7 +2,7 @@
 //! (read-only) by every stream.
 
 use crate::error::{Result, RuntimeError};
-use crate::plan::{Mode, Plan};
+use crate::plan::{unsupported, Mode, Plan};
 use ndarray::ArrayD;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -159,10 +159,6 @@ pub(crate) struct Inner {
 #[derive(Clone)]
 pub struct Model {
     pub(crate) inner: Arc<Inner>,
-}
-
-fn unsupported(msg: impl Into<String>) -> RuntimeError {
-    RuntimeError::Unsupported(msg.into())
 }
 
 impl Model {

@@ -63,16 +63,15 @@ pub(crate) struct Plan {
 
 impl Plan {
     /// Compiles the package's plan (`split`) or its fused graph (`fused`): on ONNX Runtime with
-    /// `ort = (environment, intra-op threads)`, else on tract. Every tensor of `expose` that a
+    /// `ort_config = (environment, intra-op threads)`, else on tract. Every tensor of `expose` that a
     /// graph produces becomes one of its outputs (for traces).
     pub fn compile(
         pkg: &Package,
         mode: Mode,
-        ort: Option<(ort::environment::Environment, usize)>,
+        ort_config: Option<(ort::environment::Environment, usize)>,
         expose: &[&str],
     ) -> Result<Plan> {
         let m = &pkg.manifest;
-        let ort_config = ort;
         let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
@@ -199,7 +198,7 @@ impl Plan {
     }
 }
 
-fn unsupported(msg: impl Into<String>) -> RuntimeError {
+pub(crate) fn unsupported(msg: impl Into<String>) -> RuntimeError {
     RuntimeError::Unsupported(msg.into())
 }
 

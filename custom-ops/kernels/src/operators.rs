@@ -144,7 +144,7 @@ const SAME_AS_FIRST_5D: [OutputDim; 5] =
 /// The first input's shape as the kernel's array (the table's ranks make this total; checked
 /// anyway, so that no call can panic).
 fn array<const R: usize>(s: &[usize]) -> Result<[usize; R], KernelError> {
-    s.try_into().map_err(|_| KernelError::ShapeOverflow { shape: s.to_vec() })
+    s.try_into().map_err(|_| KernelError::BufferLength { name: "first input's shape", expected: R, got: s.len() })
 }
 
 /// The entry of the operator `name`, if it is one of [`OPERATORS`].

@@ -67,7 +67,6 @@ fn package_grid(dir: &Path) -> Result<GridSpec> {
     })
 }
 
-/// A temporary file beside `out`, removed unless renamed to `out`.
 /// Room for the `.npy` header, rewritten once the frame count is known.
 const NPY_HEADER: usize = 256;
 /// Room for the safetensors JSON header (three tensors), space-padded.
