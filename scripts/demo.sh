@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The demo: installs what running a model needs (the onnxruntime wheel, no torch) and builds the
-# `tes` binary (a few minutes the first time, progress shown), then runs the shipped model on the
-# built-in synthetic stereo event sequence (models/demo-sequence) and writes colour disparity
-# PNGs beside the ground truth. Afterwards `target/debug/tes` runs on your own data (README).
+# The demo: installs what running a model needs (the onnxruntime wheel, no torch) and builds a
+# lean `tes` binary (ONNX Runtime only; about 3 minutes on 2 cores the first time, progress
+# shown), then runs the shipped model on the built-in synthetic stereo event sequence
+# (models/demo-sequence) and writes colour disparity PNGs beside the ground truth. Afterwards
+# `target/demo/tes` runs on your own data (README).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export TES_SETUP=demo

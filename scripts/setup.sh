@@ -5,7 +5,7 @@
 # own options (the strict ones apply inside the install steps only).
 #
 # TES_SETUP=demo: only what running a model needs, the onnxruntime wheel (tens of MB; no torch)
-# and the `tes` binary. Default (full): the export package with torch and the test tools, and
+# and a lean `tes` binary (target/demo/tes: ONNX Runtime only, no tract). Default (full): the export package with torch and the test tools, and
 # every Rust target (what scripts/test.sh needs).
 
 _tes_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -40,8 +40,9 @@ if ! (
             step "pip install onnxruntime (the ONNX Runtime library tes loads; no torch)"
             python -m pip install -q --no-cache-dir --disable-pip-version-check "onnxruntime==1.31.1" "numpy==2.4.6"
         fi
-        step "cargo build -p tes-cli (the tes binary; the first build takes a few minutes)"
-        cargo build -p tes-cli
+        # Lean: ONNX Runtime only, no tract (its crates are 5 of the full build's 8 minutes).
+        step "cargo build -p tes-cli --no-default-features --profile demo (target/demo/tes; about 3 minutes the first time)"
+        cargo build -p tes-cli --no-default-features --profile demo
     else
         if ! python -c "import tes_export, torch, onnxruntime, h5py, hdf5plugin, pytest" 2>/dev/null \
            || [ export/pyproject.toml -nt .venv/.tes-installed ]; then
@@ -67,7 +68,11 @@ fi
 ORT_DYLIB_PATH="$(python -c 'import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi"))')/libonnxruntime.so.1.31.1"
 export ORT_DYLIB_PATH
 export TES_ROOT="$_tes_root"
-export TES_BIN="$_tes_root/target/debug/tes"
+if [ "$_tes_mode" = demo ]; then
+    export TES_BIN="$_tes_root/target/demo/tes"
+else
+    export TES_BIN="$_tes_root/target/debug/tes"
+fi
 if [ "$_tes_mode" != demo ]; then
     export TES_OPS_LIBRARY="$_tes_root/custom-ops/pylib/target/debug/libtes_ops_pylib.so"
 fi

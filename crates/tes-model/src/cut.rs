@@ -23,7 +23,7 @@ use crate::error::GraphError;
 use crate::graph::{is_standard_domain, CheckedGraph};
 use crate::types::{tes_output_type, TypeInfo};
 use std::collections::{BTreeMap, HashMap, HashSet};
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 /// One standard-op subgraph of the plan.
 #[derive(Debug, Clone, PartialEq)]

@@ -79,6 +79,9 @@ pub enum PackageError {
     NotRegular(PathBuf),
     #[error("{path} is a symlink to {target}, outside the package")]
     NotInside { path: PathBuf, target: PathBuf },
+    #[error("converting a model needs tract's shape analysis, which this build of tes leaves out \
+(the demo's lean build); build with the default features: `cargo build --release -p tes-cli`")]
+    NoShapeAnalysis,
 }
 
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> PackageError {

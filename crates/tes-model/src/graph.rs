@@ -1,4 +1,4 @@
-//! Decoding an ONNX model (prost, through `tract_onnx::pb`) and checking the rules `tes convert`
+//! Decoding an ONNX model (prost, the `tes-onnx` messages) and checking the rules `tes convert`
 //! relies on: IR and opset versions, the `tes` operators, unique names, no dangling names, no
 //! cycle, and the metadata (`tes.config`, `tes.input`, `tes.states`) of docs/contract.md.
 
@@ -6,7 +6,7 @@ use crate::error::GraphError;
 use crate::manifest::{Dim, InputSize};
 use prost::Message;
 use std::collections::{BTreeSet, HashMap, HashSet};
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 pub const TES_DOMAIN: &str = "tes";
 pub const TES_DOMAIN_VERSION: i64 = 1;
@@ -142,7 +142,8 @@ fn meta_err(key: &str, message: impl Into<String>) -> GraphError {
 
 /// Static shape of a value info, if every dimension is a known size.
 pub fn static_shape(vi: &pb::ValueInfoProto) -> Option<(i32, Vec<i64>)> {
-    let pb::type_proto::Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
+    // Sequences, maps and the other non-tensor types have no tensor shape.
+    let Some(pb::type_proto::Value::TensorType(t)) = vi.r#type.as_ref()?.value.as_ref() else { return None };
     let dims = t
         .shape
         .as_ref()?
@@ -158,7 +159,7 @@ pub fn static_shape(vi: &pb::ValueInfoProto) -> Option<(i32, Vec<i64>)> {
 
 /// The shape of a value info as manifest dims (`None`: no shape given).
 pub fn value_info_dims(vi: &pb::ValueInfoProto) -> Option<(i32, Option<Vec<Dim>>)> {
-    let pb::type_proto::Value::TensorType(t) = vi.r#type.as_ref()?.value.as_ref()?;
+    let Some(pb::type_proto::Value::TensorType(t)) = vi.r#type.as_ref()?.value.as_ref() else { return None };
     let shape = t.shape.as_ref().map(|s| {
         s.dim
             .iter()

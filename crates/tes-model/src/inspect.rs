@@ -14,7 +14,7 @@ use crate::Package;
 use crate::PackageError;
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StepReport {

@@ -28,9 +28,9 @@ pub mod weights;
 
 pub use error::{GraphError, PackageError, WeightsError};
 pub use manifest::{Dim, InputSize, Manifest, StateInit, StateSpec, Step, TensorSpec, FORMAT_VERSION};
-pub use package::{convert, convert_bytes, ConvertOptions, ConvertedPackage, Package};
+pub use package::{convert, convert_bytes, convert_bytes_typed, ConvertOptions, ConvertedPackage, Package};
 pub use runnable::{check_runnable, RunSpec};
-pub use tract_onnx::pb;
+pub use tes_onnx as pb;
 
 /// ONNX IR versions accepted (the exporter writes 9; onnxruntime 1.31 reads up to 11).
 pub const MIN_IR_VERSION: i64 = 3;

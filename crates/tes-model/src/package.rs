@@ -10,7 +10,7 @@ use crate::weights::{initializers_to_safetensors, replace_initializers};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FUSED_FILE: &str = "fused.onnx";
@@ -28,6 +28,9 @@ pub struct ConvertOptions {
     pub weights: Option<PathBuf>,
     /// Golden vectors to ship with the package (copied as they are).
     pub golden: Option<PathBuf>,
+    /// The types of the graph's tensors, found elsewhere (`tes_runtime::shapes`, by running the
+    /// graph); `None`: tract's analysis of each subgraph (the `tract` feature).
+    pub tensor_types: Option<HashMap<String, TypeInfo>>,
 }
 
 /// A converted package in memory: its manifest and the bytes of every file.
@@ -40,11 +43,22 @@ pub struct ConvertedPackage {
 }
 
 /// Checks and cuts a model given as bytes (weights replaced by `weights`, a safetensors
-/// buffer, if given). Writes nothing.
+/// buffer, if given), its tensors typed by tract's analysis. Writes nothing.
 pub fn convert_bytes(
     model_bytes: &[u8],
     weights: Option<&[u8]>,
     golden: Option<&[u8]>,
+) -> Result<ConvertedPackage, PackageError> {
+    convert_bytes_typed(model_bytes, weights, golden, None)
+}
+
+/// [`convert_bytes`] with the tensors' types given (`tensor_types`, see
+/// [`ConvertOptions::tensor_types`]) instead of analysed.
+pub fn convert_bytes_typed(
+    model_bytes: &[u8],
+    weights: Option<&[u8]>,
+    golden: Option<&[u8]>,
+    tensor_types: Option<&HashMap<String, TypeInfo>>,
 ) -> Result<ConvertedPackage, PackageError> {
     let mut model = decode_model(model_bytes)?;
     let fused_bytes = match weights {
@@ -56,7 +70,7 @@ pub fn convert_bytes(
     };
     let checked = check(&model)?;
     let mut files = BTreeMap::new();
-    let (manifest_parts, subgraphs) = cut_to_steps(&checked)?;
+    let (manifest_parts, subgraphs) = cut_to_steps(&checked, tensor_types)?;
     let mut sub_files = BTreeMap::new();
     for (name, m) in &subgraphs {
         sub_files.insert(name.clone(), encode_model(m));
@@ -92,10 +106,25 @@ pub fn convert_bytes(
 type Parts = (Vec<TensorSpec>, Vec<TensorSpec>, Vec<StateSpec>, Vec<Step>);
 
 /// Cuts a checked graph and builds the typed subgraph models, propagating types step by step
-/// (tract's analysis for subgraphs, the contract's rules for custom nodes).
-fn cut_to_steps(c: &CheckedGraph<'_>) -> Result<(Parts, BTreeMap<String, pb::ModelProto>), PackageError> {
+/// (`known` types, else tract's analysis, for subgraphs; the contract's rules for custom nodes).
+fn cut_to_steps(
+    c: &CheckedGraph<'_>,
+    known: Option<&HashMap<String, TypeInfo>>,
+) -> Result<(Parts, BTreeMap<String, pb::ModelProto>), PackageError> {
     let cut = plan(c);
     let mut types: HashMap<String, TypeInfo> = initial_types(c);
+    // A type found replaces one the graph declares only where it says more (a static shape).
+    let learn = |types: &mut HashMap<String, TypeInfo>, found: HashMap<String, TypeInfo>| {
+        for (t, ti) in found {
+            let better = types.get(&t).is_none_or(|old| !old.is_fully_static());
+            if better && !c.initializers.contains(&t) {
+                types.insert(t, ti);
+            }
+        }
+    };
+    if let Some(k) = known {
+        learn(&mut types, k.clone());
+    }
     let mut subgraphs = BTreeMap::new();
     let mut steps = Vec::new();
     let mut k = 0;
@@ -104,13 +133,10 @@ fn cut_to_steps(c: &CheckedGraph<'_>) -> Result<(Parts, BTreeMap<String, pb::Mod
             CutStep::Subgraph(sub) => {
                 let file = format!("subgraph_{k:02}.onnx");
                 let name = format!("subgraph_{k:02}");
-                // A first model with what is known, analysed by tract, then the final one.
-                let probe = probe_model(c, &types, sub, &name);
-                for (t, ti) in analyse_with_tract(&probe) {
-                    let better = types.get(&t).is_none_or(|old| !old.is_fully_static());
-                    if better && !c.initializers.contains(&t) {
-                        types.insert(t, ti);
-                    }
+                if known.is_none() {
+                    // A first model with what is known, analysed by tract, then the final one.
+                    let probe = probe_model(c, &types, sub, &name);
+                    learn(&mut types, analyse_with_tract(&probe)?);
                 }
                 let model = subgraph_model(c, &types, sub, &name)?;
                 steps.push(Step::Subgraph { file: file.clone(), inputs: sub.inputs.clone(), outputs: sub.outputs.clone() });
@@ -194,7 +220,8 @@ pub fn convert(model_path: &Path, out: &Path, opts: &ConvertOptions) -> Result<C
     let model = std::fs::read(model_path).map_err(io_err(model_path))?;
     let weights = opts.weights.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
     let golden = opts.golden.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
-    let pkg = convert_bytes(&model, weights.as_deref(), golden.as_deref()).map_err(|e| match e {
+    let pkg = convert_bytes_typed(&model, weights.as_deref(), golden.as_deref(), opts.tensor_types.as_ref())
+        .map_err(|e| match e {
         PackageError::Golden { message, .. } => {
             PackageError::Golden { path: opts.golden.clone().unwrap_or_default(), message }
         }

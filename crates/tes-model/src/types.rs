@@ -4,10 +4,11 @@
 //! ([`crate::cut`] runs it).
 
 use crate::graph::{is_standard_domain, value_info_dims, CheckedGraph, TES_DOMAIN};
+use crate::error::PackageError;
 use crate::manifest::{Dim, TensorSpec};
 use std::collections::HashMap;
 use tes_kernels::operators::OutputDim;
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 /// Element type (ONNX `TensorProto.DataType`) and shape (`None`: rank unknown).
 #[derive(Debug, Clone, PartialEq)]
@@ -50,7 +51,7 @@ impl TypeInfo {
                     shape,
                 })),
             }),
-            doc_string: String::new(),
+            ..Default::default()
         }
     }
 }
@@ -196,6 +197,7 @@ pub fn initial_types(c: &CheckedGraph<'_>) -> HashMap<String, TypeInfo> {
     types
 }
 
+#[cfg(feature = "tract")]
 fn onnx_elem_type(dt: tract_onnx::prelude::DatumType) -> Option<i32> {
     use tract_onnx::prelude::DatumType as D;
     Some(match dt {
@@ -217,12 +219,18 @@ fn onnx_elem_type(dt: tract_onnx::prelude::DatumType) -> Option<i32> {
 
 /// Types of the tensors of a standard-op model as tract's shape analysis finds them (only
 /// those it knows fully: element type and every dimension). A model tract cannot load gives
-/// an empty table: the analysis only adds information, it never decides validity.
-pub fn analyse_with_tract(model: &pb::ModelProto) -> HashMap<String, TypeInfo> {
+/// an empty table: the analysis only adds information, it never decides validity. A build
+/// without the `tract` feature has no analysis: [`PackageError::NoShapeAnalysis`].
+#[cfg(feature = "tract")]
+pub fn analyse_with_tract(model: &pb::ModelProto) -> Result<HashMap<String, TypeInfo>, PackageError> {
+    use prost::Message;
     use tract_onnx::prelude::*;
     use tract_onnx::tract_hir::infer::Factoid;
+    // tract decodes with its own (older) copy of the schema: hand it the bytes.
+    let bytes = model.encode_to_vec();
     let run = || -> TractResult<HashMap<String, TypeInfo>> {
-        let mut m = tract_onnx::onnx().model_for_proto_model(model)?;
+        let proto = tract_onnx::pb::ModelProto::decode(bytes.as_slice())?;
+        let mut m = tract_onnx::onnx().model_for_proto_model(&proto)?;
         // Obstinate: keep what is known even where some node cannot be analysed.
         let _ = m.analyse(true);
         let mut out = HashMap::new();
@@ -238,5 +246,10 @@ pub fn analyse_with_tract(model: &pb::ModelProto) -> HashMap<String, TypeInfo> {
         Ok(out)
     };
     // tract is a third-party analyser: a panic in it must not take the converter down.
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)).ok().and_then(|r| r.ok()).unwrap_or_default()
+    Ok(std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)).ok().and_then(|r| r.ok()).unwrap_or_default())
+}
+
+#[cfg(not(feature = "tract"))]
+pub fn analyse_with_tract(_model: &pb::ModelProto) -> Result<HashMap<String, TypeInfo>, PackageError> {
+    Err(PackageError::NoShapeAnalysis)
 }

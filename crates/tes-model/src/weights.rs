@@ -5,7 +5,7 @@ use crate::error::WeightsError;
 use crate::types::dtype_name;
 use safetensors::{Dtype, SafeTensors};
 use std::collections::{BTreeMap, HashSet};
-use tract_onnx::pb;
+use tes_onnx as pb;
 
 fn onnx_to_st(t: i32) -> Option<Dtype> {
     Some(match t {

@@ -26,6 +26,10 @@ pub enum RuntimeError {
     #[error("tract ({context}): {message}")]
     Tract { context: String, message: String },
 
+    #[error("this build of tes has no {backend} backend (the demo's lean build leaves tract out); \
+use ONNX Runtime, or build with the default features: `cargo build --release -p tes-cli`")]
+    BackendNotBuilt { backend: &'static str },
+
     #[error("custom op `{op}` (step `{step}`): {source}")]
     Kernel { step: String, op: String, source: tes_kernels::KernelError },
 
@@ -67,6 +71,7 @@ pub(crate) fn ort_err(context: impl Into<String>) -> impl FnOnce(ort::Error) -> 
     move |e| RuntimeError::Ort { context, message: e.to_string() }
 }
 
+#[cfg(feature = "tract")]
 pub(crate) fn tract_err(context: impl Into<String>) -> impl FnOnce(tract_onnx::prelude::TractError) -> RuntimeError {
     let context = context.into();
     move |e| RuntimeError::Tract { context, message: format!("{e:#}") }

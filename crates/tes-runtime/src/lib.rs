@@ -34,7 +34,13 @@ pub mod locate;
 mod model;
 mod plan;
 pub mod ort_env;
+pub mod shapes;
 mod stream;
+#[cfg(feature = "tract")]
+mod tract_graph;
+#[cfg(not(feature = "tract"))]
+#[path = "no_tract.rs"]
+mod tract_graph;
 
 pub use error::{Result, RuntimeError, ORT_LIBRARY_HINT};
 pub use model::{

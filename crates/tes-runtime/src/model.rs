@@ -24,6 +24,16 @@ impl Backend {
             Backend::Tract => "tract",
         }
     }
+
+    /// Whether this build has the backend: tract is the `tract` feature (on by default; the
+    /// demo's lean build leaves it out). Loading a model on a missing one is
+    /// [`RuntimeError::BackendNotBuilt`](crate::RuntimeError::BackendNotBuilt).
+    pub const fn is_built(self) -> bool {
+        match self {
+            Backend::Ort => true,
+            Backend::Tract => cfg!(feature = "tract"),
+        }
+    }
 }
 
 impl std::str::FromStr for Backend {

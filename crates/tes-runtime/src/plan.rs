@@ -8,7 +8,7 @@ use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 use tes_kernels::operators::{self, OpSignature};
 use tes_model::{Package, Step};
-use tract_onnx::pb;
+use tes_model::pb;
 
 /// How a step is executed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

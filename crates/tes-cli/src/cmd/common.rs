@@ -1,7 +1,7 @@
 //! What the model-loading subcommands share: the `--backend` and `--mode` values (listed in
 //! `--help`), and finding ONNX Runtime (`tes_runtime::locate`) with tract as the fallback.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use std::path::{Path, PathBuf};
 use tes_runtime::locate::{self, OrtLibrarySource};
@@ -27,19 +27,27 @@ pub fn find_ort(ort_lib: Option<&Path>) -> Option<PathBuf> {
     Some(path)
 }
 
-/// The backends to run and the ONNX Runtime library for them. `given` empty: ort when a
-/// library is found, else tract (said on stderr, with how to get ONNX Runtime). ort given but
-/// no library found: an error that says how to get one.
+/// The backends to run and the ONNX Runtime library for them. `given` empty: `default` less
+/// the backends this build lacks, and without an ONNX Runtime library tract alone (said on
+/// stderr, with how to get ONNX Runtime). A backend given that cannot run (ort with no library
+/// found, tract in a build without it): an error that says what to do.
 pub fn choose_backends(given: &[Backend], default: &[Backend], ort_lib: Option<&Path>) -> Result<(Vec<Backend>, Option<PathBuf>)> {
-    let wanted: &[Backend] = if given.is_empty() { default } else { given };
+    if let Some(b) = given.iter().find(|b| !b.is_built()) {
+        bail!("--backend {}: {}", b.name(), tes_runtime::RuntimeError::BackendNotBuilt { backend: b.name() });
+    }
+    let wanted: Vec<Backend> =
+        if given.is_empty() { default.iter().copied().filter(|b| b.is_built()).collect() } else { given.to_vec() };
     if !wanted.contains(&Backend::Ort) {
-        return Ok((wanted.to_vec(), None));
+        return Ok((wanted, None));
     }
     if let Some(lib) = find_ort(ort_lib) {
-        return Ok((wanted.to_vec(), Some(lib)));
+        return Ok((wanted, Some(lib)));
     }
     if !given.is_empty() {
         bail!("--backend ort: {}; or run on tract (--backend tract)", locate::not_found_message());
+    }
+    if !Backend::Tract.is_built() {
+        bail!("{} (this build of tes has no tract backend to fall back on)", locate::not_found_message());
     }
     eprintln!("note: running on tract (pure Rust, slower): {}", locate::not_found_message());
     let mut rest: Vec<Backend> = wanted.iter().copied().filter(|b| *b != Backend::Ort).collect();
@@ -53,4 +61,26 @@ pub fn choose_backends(given: &[Backend], default: &[Backend], ort_lib: Option<&
 pub fn choose_backend(given: Option<Backend>, ort_lib: Option<&Path>) -> Result<(Backend, Option<PathBuf>)> {
     let (b, lib) = choose_backends(given.as_slice(), &[Backend::Ort], ort_lib)?;
     Ok((b[0], lib))
+}
+
+/// `tes_model::convert` in any build: with tract (the default) its analysis types the tensors
+/// the graph is cut at; without (the demo's lean build) one run of the graph on ONNX Runtime
+/// does (`tes_runtime::shapes`), so converting needs the library (`--ort-lib`, or found).
+pub fn convert_package(
+    model: &Path,
+    out: &Path,
+    mut opts: tes_model::ConvertOptions,
+    ort_lib: Option<&Path>,
+) -> Result<tes_model::ConvertedPackage> {
+    if !Backend::Tract.is_built() && opts.tensor_types.is_none() {
+        let Some(lib) = find_ort(ort_lib) else {
+            bail!("{} (this build of tes has no tract to analyse the graph's shapes)", locate::not_found_message());
+        };
+        let bytes = std::fs::read(model).with_context(|| format!("reading {}", model.display()))?;
+        let proto = tes_model::graph::decode_model(&bytes).with_context(|| format!("reading {}", model.display()))?;
+        let types = tes_runtime::shapes::tensor_types_by_running(&proto, Some(&lib))
+            .with_context(|| format!("finding the tensor shapes of {} on ONNX Runtime", model.display()))?;
+        opts.tensor_types = Some(types);
+    }
+    Ok(tes_model::convert(model, out, &opts)?)
 }

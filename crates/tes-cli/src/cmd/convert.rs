@@ -2,7 +2,9 @@
 
 use anyhow::Context;
 use std::path::PathBuf;
-use tes_model::{convert, ConvertOptions, Step};
+use tes_model::{ConvertOptions, Step};
+
+use super::common::convert_package;
 
 #[derive(clap::Args)]
 pub struct ConvertArgs {
@@ -17,11 +19,17 @@ pub struct ConvertArgs {
     /// Golden vectors (safetensors from torch) to ship with the package
     #[arg(long)]
     pub golden: Option<PathBuf>,
+    /// ONNX Runtime shared library, used only by a build without tract (the demo's), which
+    /// finds the graph's shapes by running it once (default: $ORT_DYLIB_PATH, then the
+    /// onnxruntime wheel of the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
+    pub ort_lib: Option<PathBuf>,
 }
 
 pub fn run(a: ConvertArgs) -> anyhow::Result<()> {
-    let opts = ConvertOptions { weights: a.weights.clone(), golden: a.golden.clone() };
-    let pkg = convert(&a.model, &a.out, &opts).with_context(|| format!("converting {}", a.model.display()))?;
+    let opts = ConvertOptions { weights: a.weights.clone(), golden: a.golden.clone(), tensor_types: None };
+    let pkg = convert_package(&a.model, &a.out, opts, a.ort_lib.as_deref())
+        .with_context(|| format!("converting {}", a.model.display()))?;
     let subgraphs = pkg.manifest.plan.iter().filter(|s| matches!(s, Step::Subgraph { .. })).count();
     let customs = pkg.manifest.plan.len() - subgraphs;
     println!(

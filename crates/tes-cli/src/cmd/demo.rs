@@ -15,7 +15,7 @@ use tes_events::{dsec, SensorSize, VoxelGridder, WindowSource};
 use tes_metrics::{DsecEvaluator, MvsecEvaluator};
 use tes_runtime::{Backend, Mode, Model, ModelOptions};
 
-use super::common::{backend_parser, choose_backend, mode_parser};
+use super::common::{backend_parser, choose_backend, convert_package, mode_parser};
 use super::run::{turbo, Staging};
 
 /// The shipped model the demo runs, relative to the repository root: the exported graph and its
@@ -94,7 +94,7 @@ fn write_pair_png(path: &Path, pred: &Array2<f32>, gt: Option<&[f32]>, max_disp:
 }
 
 /// The shipped model's package, converted from `models/` when missing or older than the graph.
-fn shipped_package(root: &Path) -> Result<PathBuf> {
+fn shipped_package(root: &Path, ort_lib: Option<&Path>) -> Result<PathBuf> {
     let src = root.join(SHIPPED_MODEL);
     let pkg = root.join(SHIPPED_PACKAGE);
     let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
@@ -110,8 +110,9 @@ fn shipped_package(root: &Path) -> Result<PathBuf> {
         if let Some(parent) = pkg.parent() {
             std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
         }
-        let opts = tes_model::ConvertOptions { weights: None, golden: Some(src.join("golden.safetensors")) };
-        tes_model::convert(&src.join("model.onnx"), &pkg, &opts)?;
+        let opts =
+            tes_model::ConvertOptions { weights: None, golden: Some(src.join("golden.safetensors")), tensor_types: None };
+        convert_package(&src.join("model.onnx"), &pkg, opts, ort_lib)?;
     }
     Ok(pkg)
 }
@@ -123,7 +124,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     };
     let package = match &args.package {
         Some(p) => p.clone(),
-        None => shipped_package(&root)?,
+        None => shipped_package(&root, args.ort_lib.as_deref())?,
     };
     let (backend, ort_library) = choose_backend(args.backend, args.ort_lib.as_deref())?;
     let options = ModelOptions { mode: args.mode, intra_threads: args.threads.max(1), ort_library, ..Default::default() };

@@ -80,7 +80,7 @@ pub fn package() -> &'static Path {
         tes_model::convert(
             &export.join("model.onnx"),
             &tmp,
-            &tes_model::ConvertOptions { weights: None, golden: Some(export.join("golden.safetensors")) },
+            &tes_model::ConvertOptions { weights: None, golden: Some(export.join("golden.safetensors")), tensor_types: None },
         )
         .expect("tes convert of the exported model");
         if std::fs::rename(&tmp, &pkg).is_err() {
