@@ -88,6 +88,8 @@ pub fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
             continue;
         }
         let e = (g - w).abs();
+        // Negated on purpose: a NaN error (one side NaN) must count as the worst.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(e <= worst.1) {
             worst = (i, e);
         }

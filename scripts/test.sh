@@ -20,6 +20,9 @@ suite() {
 }
 # --no-fail-fast: every test binary runs, and cargo lists each one that failed.
 suite "cargo test (workspace)" cargo test --workspace --quiet --no-fail-fast
+# The demo's lean build (no tract): it compiles, and what differs in it works.
+suite "cargo test (lean build, no tract)" bash -c "cargo check -p tes-cli --no-default-features --quiet &&
+    cargo test -p tes-runtime --no-default-features --quiet --no-fail-fast --test lean --test shapes"
 suite "cargo test (custom-ops/pylib)" cargo test --quiet --no-fail-fast --manifest-path custom-ops/pylib/Cargo.toml
 suite "pytest" python -m pytest -q tests
 

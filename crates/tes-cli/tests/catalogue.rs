@@ -215,11 +215,14 @@ fn dsec_folder(root: &Path, map_shape: Option<[usize; 3]>, huge_ms_to_idx: bool)
     }
 }
 
+/// Builds a case's inputs in the work folder; returns its arguments.
+type Setup = Box<dyn Fn(&Path) -> Vec<OsString>>;
+
 struct Case {
     name: &'static str,
     /// Builds the inputs in the work folder; returns the arguments (`OUT` is replaced by the
     /// `--out` path inside the work folder).
-    setup: Box<dyn Fn(&Path) -> Vec<OsString>>,
+    setup: Setup,
     expect: &'static [&'static str],
 }
 
@@ -238,15 +241,15 @@ fn run_events(p: &Path, extra: &[&str]) -> Vec<OsString> {
 }
 
 fn cases() -> Vec<Case> {
-    let c = |name: &'static str, expect: &'static [&'static str], setup: Box<dyn Fn(&Path) -> Vec<OsString>>| Case { name, setup, expect };
-    let voxel_file = |bytes: Vec<u8>| -> Box<dyn Fn(&Path) -> Vec<OsString>> {
+    let c = |name: &'static str, expect: &'static [&'static str], setup: Setup| Case { name, setup, expect };
+    let voxel_file = |bytes: Vec<u8>| -> Setup {
         Box::new(move |w: &Path| {
             let p = w.join("v.npy");
             std::fs::write(&p, &bytes).unwrap();
             run_voxels(&p)
         })
     };
-    let file = |name: &'static str, bytes: Vec<u8>, extra: &'static [&'static str]| -> Box<dyn Fn(&Path) -> Vec<OsString>> {
+    let file = |name: &'static str, bytes: Vec<u8>, extra: &'static [&'static str]| -> Setup {
         Box::new(move |w: &Path| {
             let p = w.join(name);
             std::fs::write(&p, &bytes).unwrap();
@@ -261,7 +264,7 @@ fn cases() -> Vec<Case> {
         b
     };
     let grid = B * H * W * 4;
-    let aedat_pair = |l: Vec<u8>, r: Vec<u8>| -> Box<dyn Fn(&Path) -> Vec<OsString>> {
+    let aedat_pair = |l: Vec<u8>, r: Vec<u8>| -> Setup {
         Box::new(move |w: &Path| {
             let (lp, rp) = (w.join("l.aedat4"), w.join("r.aedat4"));
             std::fs::write(&lp, &l).unwrap();
@@ -272,7 +275,7 @@ fn cases() -> Vec<Case> {
         })
     };
     let good_aedat = aedat4(&dv_xml(H, W), &[]);
-    let manifest_case = |edit: fn(&mut serde_json::Value)| -> Box<dyn Fn(&Path) -> Vec<OsString>> {
+    let manifest_case = |edit: fn(&mut serde_json::Value)| -> Setup {
         Box::new(move |w: &Path| {
             let pkg = edited_package(w, edit);
             let v = w.join("v.npy");
@@ -280,7 +283,7 @@ fn cases() -> Vec<Case> {
             args(&[&"run", &pkg, &"--events", &v, &"--out", &"OUT", &"--backend", &"tract"])
         })
     };
-    let inspect_case = |edit: fn(&mut serde_json::Value)| -> Box<dyn Fn(&Path) -> Vec<OsString>> {
+    let inspect_case = |edit: fn(&mut serde_json::Value)| -> Setup {
         Box::new(move |w: &Path| args(&[&"inspect", &edited_package(w, edit)]))
     };
     vec![

@@ -276,8 +276,7 @@ pub fn plan_windows(targets: &[(i64, Option<usize>, Option<u32>)], schedule: Sch
             for &(t, g, f) in targets {
                 let mut fill = Vec::new();
                 let mut k = 1i64;
-                loop {
-                    let Some(te) = k.checked_mul(period_us).and_then(|d| t.checked_sub(d)) else { break };
+                while let Some(te) = k.checked_mul(period_us).and_then(|d| t.checked_sub(d)) {
                     match prev {
                         Some(p) if te <= p => break,
                         None if k as usize > warmup => break,

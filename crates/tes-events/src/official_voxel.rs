@@ -69,7 +69,7 @@ impl OfficialGridder {
         let Some(t_first) = kept.next() else {
             return Ok(drops);
         };
-        let t_last = kept.last().unwrap_or(t_first);
+        let t_last = kept.next_back().unwrap_or(t_first);
         let span = (t_last - t_first) as f32;
         let (nb, h, w) = (self.bins as i64, self.height as i64, self.width as i64);
         let scale = (self.bins - 1) as f32;

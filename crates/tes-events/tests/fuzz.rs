@@ -55,7 +55,7 @@ fn pair_npz(seed: u64) -> Vec<u8> {
     members.push(("height".into(), npy_bytes("<i8", false, &[], &12i64.to_le_bytes())));
     members.push(("width".into(), npy_bytes("<i8", false, &[], &16i64.to_le_bytes())));
     let refs: Vec<(&str, Vec<u8>)> = members.iter().map(|(n, b)| (n.as_str(), b.clone())).collect();
-    npz_bytes(&refs, seed % 2 == 0)
+    npz_bytes(&refs, seed.is_multiple_of(2))
 }
 
 const DV_XML: &str = r#"<?xml version="1.0"?><dv version="2.0"><node name="outInfo" path="/x/"><node name="0" path="/x/0/"><attr key="compression" type="string">NONE</attr><attr key="typeIdentifier" type="string">EVTS</attr><node name="info" path="/x/0/info/"><attr key="sizeX" type="int">16</attr><attr key="sizeY" type="int">12</attr><attr key="source" type="string">a &amp; b</attr></node></node></node></dv>"#;
@@ -384,7 +384,7 @@ fn fuzz_dsec(rng: &mut Rng, dir: &Path, valid_events: &[u8]) {
 #[test]
 fn fuzz_event_readers() {
     let secs: f64 = std::env::var("TES_FUZZ_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(3.0);
-    let seed: u64 = std::env::var("TES_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0xe7e4_75);
+    let seed: u64 = std::env::var("TES_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0x00e7_e475);
     let only: Option<Vec<String>> = std::env::var("TES_FUZZ_TARGETS").ok().map(|s| s.split(',').map(String::from).collect());
     let targets = ["npy", "npz", "voxels", "aedat4", "evt", "dsec"];
     let active: Vec<usize> = (0..targets.len()).filter(|&i| only.as_ref().is_none_or(|o| o.iter().any(|t| t == targets[i]))).collect();

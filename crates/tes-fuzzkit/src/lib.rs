@@ -7,6 +7,8 @@
 pub struct Rng(pub u64);
 
 impl Rng {
+    // A generator's draw, not an iterator: it never ends.
+    #[allow(clippy::should_implement_trait)]
     pub fn next(&mut self) -> u64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;

@@ -31,7 +31,8 @@ use ONNX Runtime, or build with the default features: `cargo build --release -p 
     BackendNotBuilt { backend: &'static str },
 
     #[error("custom op `{op}` (step `{step}`): {source}")]
-    Kernel { step: String, op: String, source: tes_kernels::KernelError },
+    // Boxed: the kernel error is the largest variant by far, and every `Result` would carry it.
+    Kernel { step: String, op: String, source: Box<tes_kernels::KernelError> },
 
     #[error("the package cannot be run: {0}")]
     Unsupported(String),

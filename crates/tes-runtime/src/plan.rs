@@ -185,7 +185,7 @@ impl Plan {
                     let out = pool.install(|| run_kernel(op, &ins)).map_err(|source| RuntimeError::Kernel {
                         step: label.clone(),
                         op: op.name.into(),
-                        source,
+                        source: Box::new(source),
                     })?;
                     store.insert(output.clone(), out);
                 }

@@ -26,6 +26,7 @@ fn load_model() -> pb::ModelProto {
 }
 
 #[test]
+#[cfg_attr(not(feature = "tract"), ignore = "compares with tract's analysis: the `tract` feature")]
 fn running_types_make_the_package_tract_makes() {
     let lib = common::ort_library().expect("ONNX Runtime library: set ORT_DYLIB_PATH");
     let types = shapes::tensor_types_by_running(&load_model(), Some(&lib)).unwrap();

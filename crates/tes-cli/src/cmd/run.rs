@@ -372,6 +372,7 @@ pub fn dsec_test_set(p: &Path) -> Option<Vec<PathBuf>> {
 
 /// One source through one stream: PNGs (and colour, npy) and `frames.txt` into `dir`, the test
 /// rows into `submission`. Returns the number of outputs.
+#[allow(clippy::too_many_arguments)] // one call site; a struct would only rename the arguments
 fn run_source(
     args: &RunArgs,
     model: &Model,

@@ -16,7 +16,7 @@ pub fn vi(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
                 }),
             })),
         }),
-        doc_string: String::new(),
+        ..Default::default()
     }
 }
 

@@ -37,7 +37,7 @@ fn source_hash() -> String {
                 if name != "__pycache__" {
                     walk(&p, out);
                 }
-            } else if !p.extension().is_some_and(|x| x == "pyc") {
+            } else if p.extension().is_none_or(|x| x != "pyc") {
                 out.push(p);
             }
         }
