@@ -3,6 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::builder::{PossibleValuesParser, TypedValueParser};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tes_runtime::locate::{self, OrtLibrarySource};
 use tes_runtime::{Backend, Mode};
@@ -63,24 +64,36 @@ pub fn choose_backend(given: Option<Backend>, ort_lib: Option<&Path>) -> Result<
     Ok((b[0], lib))
 }
 
-/// `tes_model::convert` in any build: with tract (the default) its analysis types the tensors
-/// the graph is cut at; without (the demo's lean build) one run of the graph on ONNX Runtime
-/// does (`tes_runtime::shapes`), so converting needs the library (`--ort-lib`, or found).
+/// The types of a graph's tensors for converting it, where this build needs them given: `None`
+/// with tract (its analysis types the cut), else one run of the graph on ONNX Runtime
+/// (`tes_runtime::shapes`; the library from `--ort-lib`, or found), so the lean build can convert.
+pub fn tensor_types_for(
+    model_bytes: &[u8],
+    model: &Path,
+    ort_lib: Option<&Path>,
+) -> Result<Option<HashMap<String, tes_model::types::TypeInfo>>> {
+    if Backend::Tract.is_built() {
+        return Ok(None);
+    }
+    let Some(lib) = find_ort(ort_lib) else {
+        bail!("{} (this build of tes has no tract to analyse the graph's shapes)", locate::not_found_message());
+    };
+    let proto = tes_model::graph::decode_model(model_bytes).with_context(|| format!("reading {}", model.display()))?;
+    let types = tes_runtime::shapes::tensor_types_by_running(&proto, Some(&lib))
+        .with_context(|| format!("finding the tensor shapes of {} on ONNX Runtime", model.display()))?;
+    Ok(Some(types))
+}
+
+/// `tes_model::convert` in any build, the tensors typed by [`tensor_types_for`].
 pub fn convert_package(
     model: &Path,
     out: &Path,
     mut opts: tes_model::ConvertOptions,
     ort_lib: Option<&Path>,
 ) -> Result<tes_model::ConvertedPackage> {
-    if !Backend::Tract.is_built() && opts.tensor_types.is_none() {
-        let Some(lib) = find_ort(ort_lib) else {
-            bail!("{} (this build of tes has no tract to analyse the graph's shapes)", locate::not_found_message());
-        };
+    if opts.tensor_types.is_none() && !Backend::Tract.is_built() {
         let bytes = std::fs::read(model).with_context(|| format!("reading {}", model.display()))?;
-        let proto = tes_model::graph::decode_model(&bytes).with_context(|| format!("reading {}", model.display()))?;
-        let types = tes_runtime::shapes::tensor_types_by_running(&proto, Some(&lib))
-            .with_context(|| format!("finding the tensor shapes of {} on ONNX Runtime", model.display()))?;
-        opts.tensor_types = Some(types);
+        opts.tensor_types = tensor_types_for(&bytes, model, ort_lib)?;
     }
     Ok(tes_model::convert(model, out, &opts)?)
 }

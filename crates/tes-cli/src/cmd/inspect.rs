@@ -3,7 +3,9 @@
 use anyhow::Context;
 use std::path::PathBuf;
 use tes_model::inspect::{inspect_converted, inspect_package, render};
-use tes_model::{convert_bytes, Package};
+use tes_model::{convert_bytes_typed, Package};
+
+use super::common::tensor_types_for;
 
 #[derive(clap::Args)]
 pub struct InspectArgs {
@@ -12,6 +14,11 @@ pub struct InspectArgs {
     /// Print the report as JSON
     #[arg(long)]
     pub json: bool,
+    /// ONNX Runtime shared library, used only by a build without tract (the demo's) to find an
+    /// ONNX graph's shapes by running it once (default: $ORT_DYLIB_PATH, then the onnxruntime
+    /// wheel of the repository's .venv or of python3, then the system library path)
+    #[arg(long, value_name = "FILE")]
+    pub ort_lib: Option<PathBuf>,
 }
 
 pub fn run(a: InspectArgs) -> anyhow::Result<()> {
@@ -30,7 +37,9 @@ pub fn run(a: InspectArgs) -> anyhow::Result<()> {
             anyhow::bail!("{}: not a package folder or a regular file", a.path.display());
         }
         let bytes = std::fs::read(&a.path).with_context(|| format!("reading {}", a.path.display()))?;
-        let pkg = convert_bytes(&bytes, None, None).with_context(|| format!("checking {}", a.path.display()))?;
+        let types = tensor_types_for(&bytes, &a.path, a.ort_lib.as_deref())?;
+        let pkg = convert_bytes_typed(&bytes, None, None, types.as_ref())
+            .with_context(|| format!("checking {}", a.path.display()))?;
         inspect_converted(&pkg)
     };
     if a.json {
