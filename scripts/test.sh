@@ -24,10 +24,12 @@ suite "cargo test (workspace)" cargo test --workspace --quiet --no-fail-fast
 suite "cargo test (lean build, no tract)" bash -c "cargo check -p tes-cli --no-default-features --quiet &&
     cargo test -p tes-runtime --no-default-features --quiet --no-fail-fast --test lean --test shapes"
 # The README's first command as a user runs it (the lean build into target/demo/, then the demo),
-# and the lean binary's other conversion by running (inspect of a graph).
+# and the lean binary's other conversions by running (inspect of a graph; convert refuses an
+# existing folder before it runs the graph).
 suite "demo (scripts/demo.sh)" bash -c 'out="$(mktemp -d)/demo" && bash scripts/demo.sh "$out" &&
     n=$(find "$out" -name "*.png" | wc -l) && echo "demo wrote $n frames" && [ "$n" -eq 40 ] &&
-    target/demo/tes inspect models/mvsec-synthetic/model.onnx | grep -q "subgraph_04"'
+    target/demo/tes inspect models/mvsec-synthetic/model.onnx | grep -q "subgraph_04" &&
+    { target/demo/tes convert models/mvsec-synthetic/model.onnx --out "$out" 2>&1 | grep -q "already exists"; }'
 suite "cargo test (custom-ops/pylib)" cargo test --quiet --no-fail-fast --manifest-path custom-ops/pylib/Cargo.toml
 suite "pytest" python -m pytest -q tests
 

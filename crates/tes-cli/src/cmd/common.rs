@@ -92,6 +92,10 @@ pub fn convert_package(
     ort_lib: Option<&Path>,
 ) -> Result<tes_model::ConvertedPackage> {
     if opts.tensor_types.is_none() && !Backend::Tract.is_built() {
+        // Refused before the run, which takes seconds at full size.
+        if out.exists() {
+            return Err(tes_model::PackageError::Exists(out.to_path_buf()).into());
+        }
         let bytes = std::fs::read(model).with_context(|| format!("reading {}", model.display()))?;
         opts.tensor_types = tensor_types_for(&bytes, model, ort_lib)?;
     }
