@@ -82,7 +82,7 @@ impl Plan {
                 add_subgraph_value_infos(pkg, &mut proto)?;
             }
             if !expose.is_empty() {
-                let added = expose_outputs(&mut proto, expose);
+                let added = expose_outputs(&mut proto, expose, true);
                 if !added.is_empty() {
                     outputs.extend(added);
                     bytes = tes_model::graph::encode_model(&proto);
@@ -203,8 +203,9 @@ pub(crate) fn unsupported(msg: impl Into<String>) -> RuntimeError {
 }
 
 /// Adds every tensor of `wanted` that a node of `model` produces, and that is not an output
-/// yet, as a float output (shape left to the runtime); returns the names added.
-fn expose_outputs(model: &mut pb::ModelProto, wanted: &[&str]) -> Vec<String> {
+/// yet, as an output: declared float32 (shape left to the runtime), or with no type at all where
+/// `declare_float` is false (ONNX Runtime then takes the type it infers); returns the names added.
+pub(crate) fn expose_outputs(model: &mut pb::ModelProto, wanted: &[&str], declare_float: bool) -> Vec<String> {
     let Some(g) = model.graph.as_mut() else { return Vec::new() };
     let produced: HashSet<&str> = g.node.iter().flat_map(|n| n.output.iter().map(String::as_str)).collect();
     let present: HashSet<String> = g.output.iter().map(|o| o.name.clone()).collect();
@@ -215,7 +216,11 @@ fn expose_outputs(model: &mut pb::ModelProto, wanted: &[&str]) -> Vec<String> {
         }
     }
     for a in &added {
-        g.output.push(tes_model::types::TypeInfo { elem_type: 1, shape: None }.to_value_info(a));
+        g.output.push(if declare_float {
+            tes_model::types::TypeInfo { elem_type: 1, shape: None }.to_value_info(a)
+        } else {
+            pb::ValueInfoProto { name: a.clone(), ..Default::default() }
+        });
         // A value_info of the same name would now duplicate the output's declaration.
         g.value_info.retain(|v| &v.name != a);
     }

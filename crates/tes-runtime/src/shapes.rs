@@ -22,16 +22,18 @@ pub fn tensor_types_by_running(model: &pb::ModelProto, ort_library: Option<&Path
     // First: any ort call before the library is loaded would make ort load one by itself.
     let env = crate::ort_env::environment(ort_library)?;
     let mut model = model.clone();
-    let graph = model.graph.as_mut().ok_or_else(|| RuntimeError::Unsupported("the model has no graph".into()))?;
+    let produced: Vec<String> = model
+        .graph
+        .as_ref()
+        .ok_or_else(|| RuntimeError::Unsupported("the model has no graph".into()))?
+        .node
+        .iter()
+        .flat_map(|n| n.output.iter().filter(|o| !o.is_empty()).cloned())
+        .collect();
     // Every node output becomes a graph output, untyped: ONNX Runtime takes the type it infers.
-    let present: HashSet<String> = graph.output.iter().map(|o| o.name.clone()).collect();
-    let produced: Vec<String> =
-        graph.node.iter().flat_map(|n| n.output.iter().filter(|o| !o.is_empty()).cloned()).collect();
-    let added: HashSet<&String> = produced.iter().filter(|o| !present.contains(*o)).collect();
-    graph.value_info.retain(|v| !added.contains(&v.name));
-    for name in &added {
-        graph.output.push(pb::ValueInfoProto { name: (*name).clone(), ..Default::default() });
-    }
+    let produced: Vec<&str> = produced.iter().map(String::as_str).collect();
+    crate::plan::expose_outputs(&mut model, &produced, false);
+    let graph = model.graph.as_ref().expect("checked above");
     let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
     let mut inputs: Vec<(String, SessionInputValue<'static>)> = Vec::new();
     for vi in graph.input.iter().filter(|vi| !initializers.contains(vi.name.as_str())) {
