@@ -7,7 +7,6 @@ by `cargo build --manifest-path custom-ops/pylib/Cargo.toml` (scripts/setup.sh d
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import torch
 from safetensors.numpy import load_file
 
 from tes_export import ops
+from test_package_common import ops_library
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTDATA = ROOT / "custom-ops" / "testdata"
@@ -27,12 +27,7 @@ OPS = sorted(p.stem[len("single_"):] for p in TESTDATA.glob("single_*.onnx"))
 
 
 def library() -> Path:
-    path = Path(os.environ.get("TES_OPS_LIBRARY", ROOT / "custom-ops/pylib/target/debug/libtes_ops_pylib.so"))
-    if not path.exists():
-        pytest.fail(
-            f"{path} not built: run `cargo build --manifest-path custom-ops/pylib/Cargo.toml` (scripts/setup.sh does)"
-        )
-    return path
+    return ops_library()
 
 
 def session(model: Path | str) -> ort.InferenceSession:

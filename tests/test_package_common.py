@@ -67,8 +67,20 @@ def torch_custom_ops():
     }
 
 
+def ops_library() -> Path:
+    """The tes custom-op library for Python onnxruntime: `$TES_OPS_LIBRARY`, else
+    custom-ops/pylib/target/debug/libtes_ops_pylib.so (scripts/setup.sh builds it)."""
+    path = Path(os.environ.get("TES_OPS_LIBRARY", REPO / "custom-ops/pylib/target/debug/libtes_ops_pylib.so"))
+    if not path.exists():
+        pytest.fail(
+            f"{path} not built: run `cargo build --manifest-path custom-ops/pylib/Cargo.toml` (scripts/setup.sh does)"
+        )
+    return path
+
+
 def run_plan(pkg: Path, feeds: dict, custom: dict, keep_all=True) -> dict:
-    """Runs a package step by step as its manifest says: subgraphs in onnxruntime, custom
+    """Runs a package step by step as its manifest says: subgraphs in onnxruntime (with the tes
+    library where a subgraph imports domain `tes`: its lowered `tes::Conv3d` nodes), custom
     steps by `custom[op_type]`. Returns every tensor by name."""
     import onnxruntime as ort
 
@@ -76,7 +88,10 @@ def run_plan(pkg: Path, feeds: dict, custom: dict, keep_all=True) -> dict:
     env = dict(feeds)
     for step in manifest["plan"]:
         if step["kind"] == "subgraph":
-            sess = ort.InferenceSession(str(pkg / step["file"]), providers=["CPUExecutionProvider"])
+            so = ort.SessionOptions()
+            if any(o.domain == "tes" for o in onnx.load(pkg / step["file"]).opset_import):
+                so.register_custom_ops_library(str(ops_library()))
+            sess = ort.InferenceSession(str(pkg / step["file"]), so, providers=["CPUExecutionProvider"])
             outs = sess.run(step["outputs"], {k: env[k] for k in step["inputs"]})
             env.update(zip(step["outputs"], outs))
         else:

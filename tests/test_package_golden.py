@@ -1,6 +1,8 @@
 """The MVSEC golden clip through a package: subgraphs in onnxruntime-Python, custom steps by the
 torch reference ops (export/tes_export/ops.py), state carried by the manifest's state pairs,
-following the manifest's plan. Every named tensor matches torch's golden within 1e-4."""
+following the manifest's plan. Every named tensor matches torch's golden within 1e-4, with the
+5-D convolutions lowered to `tes::Conv3d` (the default; Python onnxruntime runs them through the
+tes library) and kept as ONNX's (`tes convert --standard-conv3d`)."""
 
 from __future__ import annotations
 
@@ -15,12 +17,31 @@ from test_package_common import run_plan, run_tes, torch_custom_ops
 TOL = 1e-4
 
 
-@pytest.fixture(scope="module")
-def mvsec_pkg(mvsec_tes_export, tmp_path_factory):
+@pytest.fixture(scope="module", params=["lowered", "standard-conv3d"])
+def mvsec_pkg(mvsec_tes_export, tmp_path_factory, request):
     out = tmp_path_factory.mktemp("pkg") / "mvsec"
+    flags = ["--standard-conv3d"] if request.param == "standard-conv3d" else []
     run_tes("convert", mvsec_tes_export / "model.onnx", "--out", out,
-            "--golden", mvsec_tes_export / "golden.safetensors", check=True)
+            "--golden", mvsec_tes_export / "golden.safetensors", *flags, check=True)
     return out
+
+
+def test_convolutions_are_lowered_unless_asked_not_to(mvsec_pkg, request):
+    import onnx
+
+    m = json.loads((mvsec_pkg / "manifest.json").read_text())
+    ops = {}
+    for s in m["plan"]:
+        if s["kind"] == "subgraph":
+            for n in onnx.load(mvsec_pkg / s["file"]).graph.node:
+                ops[(n.domain, n.op_type)] = ops.get((n.domain, n.op_type), 0) + 1
+    five_d = ops.get(("tes", "Conv3d"), 0) + ops.get(("tes", "ConvTranspose3d"), 0)
+    if request.node.callspec.params["mvsec_pkg"] == "standard-conv3d":
+        assert five_d == 0 and ops[("", "ConvTranspose")] == 3
+    else:
+        # 24 3D convolutions and 3 transposed ones (Table B1), their BatchNormalizations folded in.
+        assert (ops[("tes", "Conv3d")], ops[("tes", "ConvTranspose3d")]) == (24, 3)
+        assert ("", "ConvTranspose") not in ops
 
 
 def test_mvsec_plan_shape(mvsec_pkg):

@@ -82,12 +82,13 @@ pub fn node_flops(n: &pb::NodeProto, types: &HashMap<String, TypeInfo>) -> Optio
     let dims = |k: usize| n.input.get(k).and_then(|s| types.get(s)).and_then(|t| t.static_dims());
     let out = || n.output.first().and_then(|s| types.get(s)).and_then(|t| t.static_dims());
     match n.op_type.as_str() {
-        "Conv" => {
+        // `Conv3d` / `ConvTranspose3d`: the `tes` kernels `tes convert` lowers 5-D ones to.
+        "Conv" | "Conv3d" => {
             let w = dims(1)?;
             let y = out()?;
             2u64.checked_mul(product(&y)?)?.checked_mul(product(&w[1..])?)
         }
-        "ConvTranspose" => {
+        "ConvTranspose" | "ConvTranspose3d" => {
             let x = dims(0)?;
             let w = dims(1)?;
             2u64.checked_mul(product(&x)?)?.checked_mul(product(&w[1..])?)

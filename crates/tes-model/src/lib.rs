@@ -20,6 +20,7 @@ pub mod cut;
 pub mod error;
 pub mod graph;
 pub mod inspect;
+pub mod lower;
 pub mod manifest;
 pub mod package;
 pub mod runnable;

@@ -31,6 +31,10 @@ pub struct ConvertOptions {
     /// The types of the graph's tensors, found elsewhere (`tes_runtime::shapes`, by running the
     /// graph); `None`: tract's analysis of each subgraph (the `tract` feature).
     pub tensor_types: Option<HashMap<String, TypeInfo>>,
+    /// Keep ONNX's 5-D convolutions as they are instead of lowering them to the `tes`
+    /// convolution kernels ([`crate::lower`]): a package whose subgraphs any ONNX runtime runs
+    /// without the `tes` operators.
+    pub standard_conv3d: bool,
 }
 
 /// A converted package in memory: its manifest and the bytes of every file.
@@ -49,28 +53,42 @@ pub fn convert_bytes(
     weights: Option<&[u8]>,
     golden: Option<&[u8]>,
 ) -> Result<ConvertedPackage, PackageError> {
-    convert_bytes_typed(model_bytes, weights, golden, None)
+    convert_bytes_typed(model_bytes, weights, golden, None, true)
 }
 
 /// [`convert_bytes`] with the tensors' types given (`tensor_types`, see
-/// [`ConvertOptions::tensor_types`]) instead of analysed.
+/// [`ConvertOptions::tensor_types`]) instead of analysed, and the 5-D convolutions lowered to
+/// the `tes` kernels (`lower_conv3d`) or not ([`ConvertOptions::standard_conv3d`]).
 pub fn convert_bytes_typed(
     model_bytes: &[u8],
     weights: Option<&[u8]>,
     golden: Option<&[u8]>,
     tensor_types: Option<&HashMap<String, TypeInfo>>,
+    lower_conv3d: bool,
 ) -> Result<ConvertedPackage, PackageError> {
     let mut model = decode_model(model_bytes)?;
-    let fused_bytes = match weights {
-        Some(w) => {
-            replace_initializers(&mut model, w)?;
-            encode_model(&model)
-        }
-        None => model_bytes.to_vec(),
-    };
+    if let Some(w) = weights {
+        replace_initializers(&mut model, w)?;
+    }
     let checked = check(&model)?;
     let mut files = BTreeMap::new();
-    let (manifest_parts, subgraphs) = cut_to_steps(&checked, tensor_types)?;
+    let (manifest_parts, mut subgraphs) = cut_to_steps(&checked, tensor_types)?;
+    let mut fused = None;
+    if lower_conv3d {
+        for m in subgraphs.values_mut() {
+            crate::lower::lower_conv3d(m);
+        }
+        let mut lowered = model.clone();
+        if crate::lower::lower_conv3d(&mut lowered).convolutions > 0 {
+            fused = Some(encode_model(&lowered));
+        }
+    }
+    // The source's own bytes where nothing changed them.
+    let fused_bytes = match (fused, weights) {
+        (Some(bytes), _) => bytes,
+        (None, Some(_)) => encode_model(&model),
+        (None, None) => model_bytes.to_vec(),
+    };
     let mut sub_files = BTreeMap::new();
     for (name, m) in &subgraphs {
         sub_files.insert(name.clone(), encode_model(m));
@@ -220,7 +238,13 @@ pub fn convert(model_path: &Path, out: &Path, opts: &ConvertOptions) -> Result<C
     let model = std::fs::read(model_path).map_err(io_err(model_path))?;
     let weights = opts.weights.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
     let golden = opts.golden.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
-    let pkg = convert_bytes_typed(&model, weights.as_deref(), golden.as_deref(), opts.tensor_types.as_ref())
+    let pkg = convert_bytes_typed(
+        &model,
+        weights.as_deref(),
+        golden.as_deref(),
+        opts.tensor_types.as_ref(),
+        !opts.standard_conv3d,
+    )
         .map_err(|e| match e {
         PackageError::Golden { message, .. } => {
             PackageError::Golden { path: opts.golden.clone().unwrap_or_default(), message }

@@ -75,6 +75,9 @@ impl Plan {
         let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
+            // A subgraph whose 5-D convolutions `tes convert` lowered to `tes::Conv3d` needs the
+            // `tes` operators registered too.
+            let tes_ops = custom_ops || proto.opset_import.iter().any(|o| o.domain == "tes");
             let mut bytes = bytes;
             if custom_ops && ort_config.is_none() {
                 // The fused graph carries few shapes; the subgraphs' value infos give tract
@@ -90,11 +93,11 @@ impl Plan {
             }
             Ok(match &ort_config {
                 Some((env, threads)) => Graph::Ort(OrtGraph::new(
-                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops },
+                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops: tes_ops },
                     bytes,
                     file.to_string(),
                 )?),
-                None => Graph::Tract(TractGraph::new(&proto, custom_ops, file.to_string())?),
+                None => Graph::Tract(TractGraph::new(&proto, tes_ops, file.to_string())?),
             })
         };
         let mut plan = Vec::new();

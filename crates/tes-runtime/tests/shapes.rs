@@ -16,7 +16,7 @@ fn shipped() -> std::path::PathBuf {
 fn convert_into(name: &str, tensor_types: Option<HashMap<String, tes_model::types::TypeInfo>>) -> std::path::PathBuf {
     let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("tes-shapes-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let opts = ConvertOptions { weights: None, golden: Some(shipped().join("golden.safetensors")), tensor_types };
+    let opts = ConvertOptions { golden: Some(shipped().join("golden.safetensors")), tensor_types, ..Default::default() };
     tes_model::convert(&shipped().join("model.onnx"), &out, &opts).unwrap();
     out
 }

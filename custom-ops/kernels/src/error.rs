@@ -22,6 +22,12 @@ pub enum KernelError {
     /// An input has an element type other than f32.
     #[error("{op}: input `{input}` must be float32, got {got}")]
     DataType { op: &'static str, input: &'static str, got: String },
+    /// A convolution's attributes do not fit its inputs (or each other).
+    #[error("{op}: {message}")]
+    Geometry { op: &'static str, message: String },
+    /// An attribute is missing or has the wrong length or value.
+    #[error("{op}: attribute `{name}`: {message}")]
+    Attribute { op: &'static str, name: &'static str, message: String },
     /// The operator received a different number of inputs than it takes.
     #[error("{op}: expected {expected} inputs, got {got}")]
     Arity { op: &'static str, expected: usize, got: usize },

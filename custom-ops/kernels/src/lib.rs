@@ -47,6 +47,7 @@
 //! * [`disparity_regression`] is finite for any finite logits (the column maximum is
 //!   subtracted); a NaN or `+inf` logit a pixel reads makes its disparity NaN.
 
+mod conv3d;
 mod cost_volume_warp;
 pub mod cpu;
 mod disparity_regression;
@@ -58,6 +59,9 @@ mod parallel;
 pub mod operators;
 mod spatial_warp;
 
+pub use conv3d::{
+    CONV_OPERATORS, CONV_SINCE_VERSION, Conv3dGeometry, ConvCall, ConvOperator, conv_operator, conv3d,
+};
 pub use cost_volume_warp::cost_volume_warp;
 pub use disparity_regression::disparity_regression;
 pub use entropy::entropy;

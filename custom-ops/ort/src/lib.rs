@@ -16,7 +16,9 @@
 //! so ONNX Runtime rejects a graph feeding another type when the session is created. Shapes are
 //! checked twice: by shape inference (when the graph's shapes are known) and again on every
 //! call, against the same rules; a mismatch is an error status from `Session::run`, never a
-//! panic. Kernels write straight into the output tensor ONNX Runtime allocates.
+//! panic. Kernels write straight into the output tensor ONNX Runtime allocates. The domain also
+//! holds the convolution operators (`Conv3d`, `ConvTranspose3d`: [`TesConvOperator`], what `tes
+//! convert` lowers 5-D convolutions to), whose geometry comes from the node's attributes.
 
 use std::ops::RangeInclusive;
 use std::sync::Mutex;
@@ -28,8 +30,8 @@ use ort::operator::{
 use ort::session::Session;
 use ort::session::builder::SessionBuilder;
 use ort::value::{Shape, SymbolicDimensions, TensorElementType, ValueRef, ValueType};
-use tes_kernels::KernelError;
 use tes_kernels::operators::{OPERATORS, OpSignature, OutputDim};
+use tes_kernels::{CONV_OPERATORS, CONV_SINCE_VERSION, ConvOperator, KernelError};
 
 /// Domain of the custom nodes.
 pub const DOMAIN: &str = "tes";
@@ -43,7 +45,8 @@ pub const DOMAIN_VERSION: RangeInclusive<u32> = 1..=u32::MAX;
 /// Runtime's registration race; the Python-onnxruntime library (`custom-ops/pylib`, which
 /// compiles this file as a module) hands it to Python's session options.
 pub(crate) fn operator_domain() -> ort::Result<OperatorDomain> {
-    OPERATORS.iter().try_fold(OperatorDomain::new(DOMAIN)?, |domain, op| domain.add(TesOperator(op)))
+    let domain = OPERATORS.iter().try_fold(OperatorDomain::new(DOMAIN)?, |domain, op| domain.add(TesOperator(op)))?;
+    CONV_OPERATORS.iter().try_fold(domain, |domain, op| domain.add(TesConvOperator(op)))
 }
 
 /// Set once a session with the `tes` domain has been created in this process; its mutex
@@ -149,5 +152,84 @@ impl Operator for TesOperator {
         };
         let dimension_symbols = SymbolicDimensions::new(op.output_dims.iter().map(symbol));
         ctx.set_output(0, &ValueType::Tensor { ty: TensorElementType::Float32, shape, dimension_symbols })
+    }
+}
+
+/// A convolution operator of domain `tes` (`Conv3d`, `ConvTranspose3d`: what `tes convert`
+/// lowers ONNX's 5-D convolutions to), as ONNX Runtime sees it. The geometry is read from the
+/// node's attributes once, when ONNX Runtime creates the kernel.
+pub struct TesConvOperator(pub &'static ConvOperator);
+
+impl Operator for TesConvOperator {
+    type Kernel<'attr> = BoxedKernel<'attr>;
+
+    fn name(&self) -> &str {
+        self.0.name
+    }
+
+    fn versions(&self) -> RangeInclusive<u32> {
+        u32::try_from(CONV_SINCE_VERSION).unwrap_or(1)..=*DOMAIN_VERSION.end()
+    }
+
+    fn inputs(&self) -> impl IntoIterator<Item = OperatorInput> {
+        ConvOperator::INPUTS.map(|_| OperatorInput::required(TensorElementType::Float32))
+    }
+
+    fn outputs(&self) -> impl IntoIterator<Item = OperatorOutput> {
+        [OperatorOutput::required(TensorElementType::Float32)]
+    }
+
+    fn create_kernel<'attr>(&self, ctx: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
+        let op = self.0;
+        let geometry = op
+            .geometry(ctx.get("strides"), ctx.get("pads"), ctx.get("output_padding"), ctx.get("relu"))
+            .map_err(kernel_error)?;
+        Ok(Box::new(move |ctx: &ComputeContext| {
+            let values = (0..3)
+                .map(|i| ctx.input(i)?.ok_or_else(|| ort::Error::new(format!("{}: input {i} is missing", op.name))))
+                .collect::<ort::Result<Vec<ValueRef<'_>>>>()?;
+            let t = values.iter().map(|v| v.try_extract_tensor::<f32>()).collect::<ort::Result<Vec<_>>>()?;
+            let shapes: Vec<&[i64]> = t.iter().map(|(s, _)| &***s).collect();
+            let call = op.check(&geometry, &shapes).map_err(kernel_error)?;
+            let mut out = ctx
+                .output(0, call.output_shape.map(|d| d as i64).to_vec())?
+                .ok_or_else(|| ort::Error::new(format!("{}: output 0 is missing", op.name)))?;
+            let (_, out) = out.try_extract_tensor_mut::<f32>()?;
+            call.run(t[0].1, t[1].1, t[2].1, out).map_err(kernel_error)
+        }))
+    }
+
+    fn infer_shape(&self, ctx: &mut ShapeInferenceContext) -> ort::Result<()> {
+        let op = self.0;
+        let geometry = op
+            .geometry(
+                ctx.attr("strides").ok(),
+                ctx.attr("pads").ok(),
+                ctx.attr("output_padding").ok(),
+                ctx.attr("relu").ok(),
+            )
+            .map_err(kernel_error)?;
+        let mut shapes = Vec::with_capacity(3);
+        for (i, input) in ctx.inputs().into_iter().enumerate().take(3) {
+            match input {
+                ValueType::Tensor { ty: TensorElementType::Float32, shape, .. } => shapes.push(shape),
+                other => {
+                    return Err(ort::Error::new(format!(
+                        "{}: input {i} must be a float32 tensor, got {other}",
+                        op.name
+                    )));
+                }
+            }
+        }
+        let known: Vec<&[i64]> = shapes.iter().map(|s| &**s).collect();
+        let dims = op.infer(&geometry, &known).map_err(kernel_error)?;
+        if dims.iter().any(|&d| d < 0) {
+            // ONNX Runtime would take -1 as a dimension's value, not as unknown, and then
+            // refuse the graph where it meets a declared size (an unknown batch after an `If`
+            // in the authors' DSEC graph). What is not known stays the graph's to declare.
+            return Ok(());
+        }
+        let dimension_symbols = SymbolicDimensions::new(std::iter::repeat_n(String::new(), dims.len()));
+        ctx.set_output(0, &ValueType::Tensor { ty: TensorElementType::Float32, shape: Shape::new(dims), dimension_symbols })
     }
 }

@@ -14,12 +14,14 @@
 //! each node becomes an inference-rule expansion (shape and type propagation) that wires a typed
 //! op; the typed op checks shapes and float32 type again on every evaluation, against the same
 //! rules as ONNX Runtime, and returns a tract error on a mismatch. Names, ranks, rules and
-//! kernels all come from the operator table, [`tes_kernels::operators::OPERATORS`].
+//! kernels all come from the operator table, [`tes_kernels::operators::OPERATORS`]; the
+//! convolution operators (`Conv3d`, `ConvTranspose3d`, [`tes_kernels::CONV_OPERATORS`]) read
+//! their geometry from the node's attributes once, at load.
 
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb::NodeProto;
-use tes_kernels::KernelError;
 use tes_kernels::operators::{OPERATORS, OpSignature, OutputDim, to_i64};
+use tes_kernels::{CONV_OPERATORS, CONV_SINCE_VERSION, Conv3dGeometry, ConvOperator, KernelError};
 use tract_onnx::tract_hir::internal::*;
 
 /// Domain of the custom nodes.
@@ -31,12 +33,13 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
         // The register takes plain fn pointers: each entry looks its signature up by op type.
         onnx.op_register.insert(op.name, build);
     }
+    for op in &CONV_OPERATORS {
+        onnx.op_register.insert(op.name, build_conv);
+    }
 }
 
-fn build(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
-    let Some(op) = tes_kernels::operators::operator(&node.op_type) else {
-        bail!("node {:?}: {} is not a tes operator", node.name, node.op_type);
-    };
+/// The checks every `tes` node passes: domain `tes`, imported at `since_version` or later.
+fn check_domain(ctx: &ParsingContext, node: &NodeProto, since_version: i64) -> TractResult<()> {
     if node.domain != DOMAIN {
         bail!(
             "node {:?}: op type {} is registered for domain {DOMAIN:?} only, this node is in domain {:?}",
@@ -48,13 +51,20 @@ fn build(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn Inferen
     // ONNX since-version rule (as ONNX Runtime applies it): an op defined in version 1 stays
     // valid in later versions of its domain until redefined.
     let version = ctx.model.opset_import.iter().find(|o| o.domain == DOMAIN).map(|o| o.version);
-    if !matches!(version, Some(v) if v >= op.since_version) {
+    if !matches!(version, Some(v) if v >= since_version) {
         bail!(
-            "node {:?}: the model must import domain {DOMAIN:?} version {} or later, it imports {version:?}",
+            "node {:?}: the model must import domain {DOMAIN:?} version {since_version} or later, it imports {version:?}",
             node.name,
-            op.since_version
         );
     }
+    Ok(())
+}
+
+fn build(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let Some(op) = tes_kernels::operators::operator(&node.op_type) else {
+        bail!("node {:?}: {} is not a tes operator", node.name, node.op_type);
+    };
+    check_domain(ctx, node, op.since_version)?;
     if !node.attribute.is_empty() {
         bail!("node {:?}: {} takes no attributes", node.name, node.op_type);
     }
@@ -187,6 +197,149 @@ impl TypedOp for TesOp {
                 OutputDim::Times((i, ax), k) => inputs[i].shape[ax].clone() * k as i64,
             })
             .collect();
+        Ok(tvec!(f32::fact(&*shape)))
+    }
+}
+
+fn build_conv(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn InferenceOp>, Vec<String>)> {
+    let Some(op) = tes_kernels::conv_operator(&node.op_type) else {
+        bail!("node {:?}: {} is not a tes operator", node.name, node.op_type);
+    };
+    check_domain(ctx, node, CONV_SINCE_VERSION)?;
+    let geometry = op.geometry(
+        node.get_attr_opt_vec::<i64>("strides")?,
+        node.get_attr_opt_vec::<i64>("pads")?,
+        node.get_attr_opt_vec::<i64>("output_padding")?,
+        node.get_attr_opt::<i64>("relu")?,
+    )?;
+    Ok((expand(TesConvOp { op, geometry }), vec![]))
+}
+
+/// A `tes` convolution (`Conv3d`, `ConvTranspose3d`) with its geometry; the same value is the
+/// inference expansion and the typed op.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct TesConvOp {
+    op: &'static ConvOperator,
+    geometry: Conv3dGeometry,
+}
+
+impl TesConvOp {
+    /// The output shape of known input shapes (`-1` for a symbol).
+    fn infer(&self, shapes: &[&[i64]]) -> TractResult<Vec<i64>> {
+        Ok(self.op.infer(&self.geometry, shapes)?)
+    }
+}
+
+impl Expansion for TesConvOp {
+    fn name(&self) -> StaticName {
+        self.op.name.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        check_input_arity(inputs, 3)?;
+        check_output_arity(outputs, 1)?;
+        for (input, rank) in inputs.iter().zip([5, 5, 1]) {
+            s.equals(&input.datum_type, f32::datum_type())?;
+            s.equals(&input.rank, rank)?;
+        }
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&outputs[0].rank, 5)?;
+        s.equals(&outputs[0].shape[0], &inputs[0].shape[0])?;
+        s.given_2(&inputs[0].shape, &inputs[1].shape, move |s, x, w| {
+            let dims = |sh: &[TDim]| sh.iter().map(|d| d.to_i64().unwrap_or(-1)).collect::<Vec<i64>>();
+            let (x, w) = (dims(&x), dims(&w));
+            let b = [-1];
+            let out = self.infer(&[&x, &w, &b])?;
+            for (a, &d) in out.iter().enumerate().skip(1) {
+                if d >= 0 {
+                    s.equals(&outputs[0].shape[a], TDim::from(d))?;
+                }
+            }
+            Ok(())
+        })?;
+        Ok(())
+    }
+
+    fn wire(&self, name: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        model.wire_node(name, self.clone(), inputs)
+    }
+}
+
+impl Op for TesConvOp {
+    fn name(&self) -> StaticName {
+        format!("tes.{}", self.op.name).into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for TesConvOp {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let op = self.op;
+        if inputs.len() != 3 {
+            bail!(KernelError::Arity { op: op.name, expected: 3, got: inputs.len() });
+        }
+        let mut slices: TVec<&[f32]> = tvec![];
+        for (i, t) in inputs.iter().enumerate() {
+            if t.datum_type() != f32::datum_type() {
+                bail!(KernelError::DataType {
+                    op: op.name,
+                    input: ConvOperator::INPUTS[i],
+                    got: format!("{:?}", t.datum_type())
+                });
+            }
+            slices.push(t.try_as_plain_ram()?.as_slice::<f32>()?);
+        }
+        let shapes: TVec<Vec<i64>> = inputs.iter().map(|t| to_i64(t.shape())).collect();
+        let shapes: TVec<&[i64]> = shapes.iter().map(|s| &**s).collect();
+        let call = op.check(&self.geometry, &shapes)?;
+        let mut out = Tensor::zero::<f32>(&call.output_shape)?;
+        call.run(slices[0], slices[1], slices[2], out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for TesConvOp {
+    as_op!();
+
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let op = self.op;
+        if inputs.len() != 3 {
+            bail!(KernelError::Arity { op: op.name, expected: 3, got: inputs.len() });
+        }
+        for (i, fact) in inputs.iter().enumerate() {
+            if fact.datum_type != f32::datum_type() {
+                bail!(KernelError::DataType {
+                    op: op.name,
+                    input: ConvOperator::INPUTS[i],
+                    got: format!("{:?}", fact.datum_type)
+                });
+            }
+        }
+        let known: TVec<Vec<i64>> =
+            inputs.iter().map(|f| f.shape.iter().map(|d| d.to_i64().unwrap_or(-1)).collect()).collect();
+        let known: TVec<&[i64]> = known.iter().map(|s| &**s).collect();
+        let out = self.infer(&known)?;
+        // A symbolic spatial size would need the convolution arithmetic on symbols: the
+        // packages tes convert writes have static shapes.
+        let mut shape: TVec<TDim> = tvec![inputs[0].shape[0].clone()];
+        for (a, &d) in out.iter().enumerate().skip(1) {
+            if d < 0 {
+                bail!(
+                    "{}: output dimension {a} depends on a symbolic input dimension ({:?})",
+                    op.name,
+                    inputs[0].shape
+                );
+            }
+            shape.push(TDim::from(d));
+        }
         Ok(tvec!(f32::fact(&*shape)))
     }
 }

@@ -24,10 +24,21 @@ pub struct ConvertArgs {
     /// onnxruntime wheel of the repository's .venv or of python3, then the system library path)
     #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
+    /// Keep the graph's 5-D convolutions as ONNX `Conv` / `ConvTranspose` nodes. By default
+    /// they become `tes::Conv3d` / `tes::ConvTranspose3d` (BatchNormalization and ReLU folded
+    /// in), the project's kernels for the cost-volume aggregation; with this flag the subgraphs
+    /// need no `tes` operators
+    #[arg(long)]
+    pub standard_conv3d: bool,
 }
 
 pub fn run(a: ConvertArgs) -> anyhow::Result<()> {
-    let opts = ConvertOptions { weights: a.weights.clone(), golden: a.golden.clone(), tensor_types: None };
+    let opts = ConvertOptions {
+        weights: a.weights.clone(),
+        golden: a.golden.clone(),
+        tensor_types: None,
+        standard_conv3d: a.standard_conv3d,
+    };
     let pkg = convert_package(&a.model, &a.out, opts, a.ort_lib.as_deref())
         .with_context(|| format!("converting {}", a.model.display()))?;
     let subgraphs = pkg.manifest.plan.iter().filter(|s| matches!(s, Step::Subgraph { .. })).count();

@@ -110,8 +110,7 @@ fn shipped_package(root: &Path, ort_lib: Option<&Path>) -> Result<PathBuf> {
         if let Some(parent) = pkg.parent() {
             std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
         }
-        let opts =
-            tes_model::ConvertOptions { weights: None, golden: Some(src.join("golden.safetensors")), tensor_types: None };
+        let opts = tes_model::ConvertOptions { golden: Some(src.join("golden.safetensors")), ..Default::default() };
         convert_package(&src.join("model.onnx"), &pkg, opts, ort_lib)?;
     }
     Ok(pkg)

@@ -38,7 +38,7 @@ pub fn run(a: InspectArgs) -> anyhow::Result<()> {
         }
         let bytes = std::fs::read(&a.path).with_context(|| format!("reading {}", a.path.display()))?;
         let types = tensor_types_for(&bytes, &a.path, a.ort_lib.as_deref())?;
-        let pkg = convert_bytes_typed(&bytes, None, None, types.as_ref())
+        let pkg = convert_bytes_typed(&bytes, None, None, types.as_ref(), true)
             .with_context(|| format!("checking {}", a.path.display()))?;
         inspect_converted(&pkg)
     };

@@ -24,9 +24,9 @@ pub fn python() -> PathBuf {
     }
 }
 
-/// A cache key over every input that shapes the exported package: the whole exporter tree
-/// (Python modules at any depth, the network configs, any other data file it reads) and its
-/// `pyproject.toml`, by relative path and content.
+/// A cache key over every input that shapes the package: the whole exporter tree (Python
+/// modules at any depth, the network configs, any other data file it reads), its
+/// `pyproject.toml` and tes-model's sources, by relative path and content.
 fn source_hash() -> String {
     use std::hash::{Hash, Hasher};
     fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
@@ -46,9 +46,12 @@ fn source_hash() -> String {
     let mut files = vec![export.join("pyproject.toml")];
     walk(&export.join("tes_export"), &mut files);
     files.sort();
+    // And the converter: what `tes convert` writes (e.g. its convolution lowering) changes the
+    // package as much as the exporter does.
+    walk(&root().join("crates/tes-model/src"), &mut files);
     let mut h = std::collections::hash_map::DefaultHasher::new();
     for f in files {
-        f.strip_prefix(&export).unwrap().hash(&mut h);
+        f.strip_prefix(root()).unwrap().hash(&mut h);
         std::fs::read(&f).unwrap().hash(&mut h);
     }
     format!("{:016x}", h.finish())
@@ -80,7 +83,7 @@ pub fn package() -> &'static Path {
         tes_model::convert(
             &export.join("model.onnx"),
             &tmp,
-            &tes_model::ConvertOptions { weights: None, golden: Some(export.join("golden.safetensors")), tensor_types: None },
+            &tes_model::ConvertOptions { golden: Some(export.join("golden.safetensors")), ..Default::default() },
         )
         .expect("tes convert of the exported model");
         if std::fs::rename(&tmp, &pkg).is_err() {

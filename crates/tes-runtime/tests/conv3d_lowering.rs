@@ -1,0 +1,172 @@
+//! `tes convert`'s lowering of 5-D convolutions (`tes_model::lower`) against ONNX Runtime's
+//! own Conv, ConvTranspose, BatchNormalization and Relu: a graph with every case the lowering
+//! takes or leaves (BatchNormalization and ReLU fused, a ReLU after a graph output left alone,
+//! stride 2, a transposed convolution with output padding, no bias, a grouped convolution that
+//! stays standard) gives the same outputs before and after, on ONNX Runtime and on tract.
+
+#[path = "common/onnx_build.rs"]
+mod onnx_build;
+
+use ndarray::ArrayD;
+use onnx_build::{bn, bn_params, init, int, ints, lcg, node, value_info};
+use ort::session::Session;
+use ort::value::Tensor;
+use tes_model::lower::{Lowered, lower_conv3d};
+use tes_model::pb;
+
+const X: [i64; 5] = [1, 4, 5, 6, 13];
+
+fn model() -> pb::ModelProto {
+    let mut inits = vec![
+        init("w1", &[6, 4, 3, 3, 3], lcg(1, 6 * 4 * 27, 0.4, 0.0)),
+        init("b1", &[6], lcg(2, 6, 1.0, 0.0)),
+        init("w2", &[5, 6, 3, 3, 3], lcg(3, 5 * 6 * 27, 0.4, 0.0)),
+        init("w3", &[5, 4, 3, 3, 3], lcg(4, 5 * 4 * 27, 0.4, 0.0)),
+        init("b3", &[4], lcg(5, 4, 1.0, 0.0)),
+        init("wg", &[4, 3, 3, 3, 3], lcg(6, 4 * 3 * 27, 0.4, 0.0)),
+    ];
+    inits.extend(bn_params("bn1", 6, 10));
+    // As torch writes a shared parameter: bn1's scale read through an Identity.
+    inits.iter_mut().find(|t| t.name == "bn1.scale").unwrap().name = "bn1.scale.shared".into();
+    inits.extend(bn_params("bn3", 4, 20));
+    let pads = [1i64; 6];
+    let nodes = vec![
+        node("Identity", &["bn1.scale.shared"], "bn1.scale", vec![]),
+        node("Conv", &["x", "w1", "b1"], "y1", vec![ints("pads", &pads), ints("kernel_shape", &[3, 3, 3])]),
+        bn("bn1", "y1", "y2"),
+        node("Relu", &["y2"], "y3", vec![]),
+        // z1 is a graph output: its ReLU stays a node.
+        node("Conv", &["y3", "w2"], "z1", vec![ints("pads", &pads), ints("strides", &[2, 2, 2])]),
+        node("Relu", &["z1"], "z2", vec![]),
+        node(
+            "ConvTranspose",
+            &["z2", "w3", "b3"],
+            "t1",
+            vec![ints("pads", &pads), ints("strides", &[2, 2, 2]), ints("output_padding", &[0, 1, 0])],
+        ),
+        bn("bn3", "t1", "t2"),
+        // Two groups: not the kernel's, stays ONNX's.
+        node("Conv", &["y3", "wg"], "g1", vec![ints("pads", &pads), int("group", 2)]),
+    ];
+    pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
+        graph: Some(pb::GraphProto {
+            name: "conv3d_cases".into(),
+            node: nodes,
+            initializer: inits,
+            input: vec![value_info("x", Some(&X))],
+            output: ["z1", "t2", "g1"].iter().map(|o| value_info(o, None)).collect(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn input() -> Vec<f32> {
+    lcg(99, X.iter().product::<i64>() as usize, 2.0, 0.0)
+}
+
+fn run_ort(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
+    let env = tes_runtime::ort_env::environment(None).expect("ONNX Runtime (set ORT_DYLIB_PATH)");
+    let bytes = tes_model::graph::encode_model(model);
+    let builder = Session::builder(&env).unwrap();
+    let mut session = tes_ops_ort::commit_with_operators(builder, |b| b.commit_from_memory(&bytes)).unwrap();
+    let x = ArrayD::from_shape_vec(X.iter().map(|&d| d as usize).collect::<Vec<_>>(), input()).unwrap();
+    let outputs = session.run(ort::inputs!["x" => Tensor::from_array(x).unwrap()]).unwrap();
+    ["z1", "t2", "g1"]
+        .iter()
+        .map(|o| {
+            let (shape, data) = outputs[*o].try_extract_tensor::<f32>().unwrap();
+            (shape.iter().map(|&d| d as usize).collect(), data.to_vec())
+        })
+        .collect()
+}
+
+#[cfg(feature = "tract")]
+fn run_tract(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
+    use tract_onnx::prelude::*;
+    let mut onnx = tract_onnx::onnx();
+    tes_ops_tract::register(&mut onnx);
+    let bytes = tes_model::graph::encode_model(model);
+    let plan = onnx.model_for_read(&mut &bytes[..]).unwrap().into_optimized().unwrap().into_runnable().unwrap();
+    let x = tract_ndarray::ArrayD::from_shape_vec(X.iter().map(|&d| d as usize).collect::<Vec<_>>(), input()).unwrap();
+    let out = plan.run(tvec!(Tensor::from(x).into())).unwrap();
+    out.iter()
+        .map(|t| (t.shape().to_vec(), t.to_plain_array_view::<f32>().unwrap().iter().copied().collect()))
+        .collect()
+}
+
+fn assert_same(got: &[(Vec<usize>, Vec<f32>)], want: &[(Vec<usize>, Vec<f32>)], what: &str) {
+    for ((o, (gs, g)), (ws, w)) in ["z1", "t2", "g1"].iter().zip(got).zip(want) {
+        assert_eq!(gs, ws, "{what}: {o} shape");
+        let scale = w.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = g.iter().zip(w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 2e-6 * scale * 100.0, "{what}: {o} differs by {err} (values up to {scale})");
+        assert!(g.iter().any(|&v| v != 0.0), "{what}: {o} is all zeros");
+    }
+}
+
+#[test]
+fn lowering_keeps_the_function_and_fuses_what_it_may() {
+    let original = model();
+    let mut lowered = original.clone();
+    let done = lower_conv3d(&mut lowered);
+    assert_eq!(done, Lowered { convolutions: 3, batch_norms: 2, relus: 1 });
+    let ops: Vec<(String, String)> =
+        lowered.graph.as_ref().unwrap().node.iter().map(|n| (n.domain.clone(), n.op_type.clone())).collect();
+    let want: Vec<(String, String)> =
+        [("tes", "Conv3d"), ("tes", "Conv3d"), ("", "Relu"), ("tes", "ConvTranspose3d"), ("", "Conv")]
+            .iter()
+            .map(|(d, o)| (d.to_string(), o.to_string()))
+            .collect();
+    assert_eq!(ops, want);
+    let g = lowered.graph.as_ref().unwrap();
+    // The first node carries the fused ReLU and writes what the ReLU wrote; the BN parameters,
+    // the Identity that forwarded one and the unfolded weights are gone (the grouped
+    // convolution's stay).
+    assert_eq!(g.node[0].output, ["y3"]);
+    assert!(g.node[0].attribute.iter().any(|a| a.name == "relu" && a.i == 1));
+    assert!(g.node[1].attribute.iter().any(|a| a.name == "relu" && a.i == 0));
+    let names: Vec<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
+    assert!(!names.iter().any(|n| n.starts_with("bn") || *n == "w1" || *n == "w3"), "{names:?}");
+    assert!(!g.node.iter().any(|n| n.op_type == "Identity"));
+    assert!(names.contains(&"wg"));
+    assert!(lowered.opset_import.iter().any(|o| o.domain == "tes"));
+
+    let reference = run_ort(&original);
+    assert_same(&run_ort(&lowered), &reference, "ONNX Runtime, lowered");
+    #[cfg(feature = "tract")]
+    assert_same(&run_tract(&lowered), &reference, "tract, lowered");
+}
+
+#[test]
+fn lowering_twice_changes_nothing_more() {
+    let mut m = model();
+    lower_conv3d(&mut m);
+    let once = m.clone();
+    assert_eq!(lower_conv3d(&mut m), Lowered::default());
+    assert_eq!(m, once);
+}
+
+#[test]
+fn a_convolution_the_kernel_does_not_take_is_left_alone() {
+    let mut m = model();
+    let g = m.graph.as_mut().unwrap();
+    // Dilation 2 and auto_pad: ONNX Runtime's.
+    g.node[1].attribute.push(ints("dilations", &[2, 2, 2]));
+    g.node[4].attribute.retain(|a| a.name != "pads");
+    g.node[4].attribute.push(pb::AttributeProto {
+        name: "auto_pad".into(),
+        r#type: 3,
+        s: b"SAME_UPPER".to_vec(),
+        ..Default::default()
+    });
+    let before = m.clone();
+    let done = lower_conv3d(&mut m);
+    assert_eq!(done, Lowered { convolutions: 1, batch_norms: 1, relus: 0 });
+    let g = m.graph.as_ref().unwrap();
+    assert_eq!(g.node.iter().filter(|n| n.op_type == "Conv").count(), 3);
+    assert_eq!(run_ort(&m).len(), run_ort(&before).len());
+    assert_same(&run_ort(&m), &run_ort(&before), "ONNX Runtime, partly lowered");
+}

@@ -1,0 +1,39 @@
+use std::time::Instant;
+use tes_kernels::{Conv3dGeometry, conv3d};
+fn main() {
+    rayon::ThreadPoolBuilder::new().num_threads(2).build_global().unwrap();
+    for (name, xs, ws, s, p, t) in [
+        ("12->12", [1usize, 12, 12, 66, 87], [12usize, 12, 3, 3, 3], 1usize, 1usize, false),
+        ("24->12", [1, 24, 12, 66, 87], [12, 24, 3, 3, 3], 1, 1, false),
+        ("7^3 s3", [1, 12, 12, 66, 87], [24, 12, 7, 7, 7], 3, 2, false),
+        ("T 7^3 s3", [1, 24, 4, 22, 29], [24, 12, 7, 7, 7], 3, 2, true),
+        ("32->32", [1, 32, 48, 30, 40], [32, 32, 3, 3, 3], 1, 1, false),
+    ] {
+        let g = Conv3dGeometry {
+            strides: [s; 3],
+            pads_begin: [p; 3],
+            pads_end: [p; 3],
+            output_padding: [0; 3],
+            transposed: t,
+            relu: true,
+        };
+        let ys = g.output_shape(xs, ws).unwrap();
+        let x = vec![0.5f32; xs.iter().product()];
+        let w = vec![0.01f32; ws.iter().product()];
+        let b = vec![0.0f32; ys[1]];
+        let mut y = vec![0.0f32; ys.iter().product()];
+        conv3d(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
+        let mut best = f64::MAX;
+        for _ in 0..30 {
+            let t0 = Instant::now();
+            conv3d(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        let macs = if t {
+            xs.iter().product::<usize>() * ws[1] * 27 * ws[2].pow(3) / 27
+        } else {
+            ys.iter().product::<usize>() * ws[1] * ws[2].pow(3)
+        };
+        println!("{name}: min {:.2} ms  {:.0} GF/s", best * 1e3, 2.0 * macs as f64 / best / 1e9);
+    }
+}

@@ -1,0 +1,998 @@
+use crate::cpu::{Level, level};
+use crate::parallel::for_each_task;
+use crate::{DisjointOut, KernelError, check_len, element_count};
+
+/// The geometry of a 3D convolution: what ONNX `Conv` / `ConvTranspose` say in their
+/// attributes (one group, dilation 1), plus the activation fused after the bias.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Conv3dGeometry {
+    /// Strides along D, H, W.
+    pub strides: [usize; 3],
+    /// Zero padding before D, H, W (ONNX `pads[0..3]`).
+    pub pads_begin: [usize; 3],
+    /// Zero padding after D, H, W (ONNX `pads[3..6]`).
+    pub pads_end: [usize; 3],
+    /// Transposed convolutions only: extra output cells after D, H, W (ONNX `output_padding`).
+    pub output_padding: [usize; 3],
+    /// A transposed convolution (weights `[C_in, C_out, kD, kH, kW]`) instead of a convolution
+    /// (weights `[C_out, C_in, kD, kH, kW]`).
+    pub transposed: bool,
+    /// `max(0, .)` after the bias.
+    pub relu: bool,
+}
+
+fn geometry_error(message: String) -> KernelError {
+    KernelError::Geometry { op: "Conv3d", message }
+}
+
+impl Conv3dGeometry {
+    /// The weights' `(C_in, C_out)` for this kind of convolution.
+    fn channels(&self, w_shape: [usize; 5]) -> (usize, usize) {
+        if self.transposed { (w_shape[0], w_shape[1]) } else { (w_shape[1], w_shape[0]) }
+    }
+
+    /// The output shape `[N, C_out, D', H', W']` of input `x_shape` and weights `w_shape`, or
+    /// why they do not fit together.
+    pub fn output_shape(&self, x_shape: [usize; 5], w_shape: [usize; 5]) -> Result<[usize; 5], KernelError> {
+        let (cin, cout) = self.channels(w_shape);
+        if x_shape[1] != cin {
+            return Err(geometry_error(format!(
+                "input has {} channels, the weights {:?} take {cin}",
+                x_shape[1], w_shape
+            )));
+        }
+        let mut out = [x_shape[0], cout, 0, 0, 0];
+        for a in 0..3 {
+            out[2 + a] = self.axis_output(a, x_shape[2 + a], w_shape[2 + a])?;
+        }
+        Ok(out)
+    }
+
+    /// The output size along spatial axis `a` (0: D) of an input size `n` and kernel size `k`.
+    fn axis_output(&self, a: usize, n: usize, k: usize) -> Result<usize, KernelError> {
+        let s = self.strides[a];
+        let (pb, pe, op) = (self.pads_begin[a], self.pads_end[a], self.output_padding[a]);
+        if s == 0 || k == 0 {
+            return Err(geometry_error(format!("axis {a}: stride {s} and kernel size {k} must be positive")));
+        }
+        let size = if self.transposed {
+            if op >= s {
+                return Err(geometry_error(format!("axis {a}: output padding {op} must be below the stride {s}")));
+            }
+            (n.saturating_sub(1) * s + op + k).checked_sub(pb + pe).filter(|_| n > 0)
+        } else {
+            if op != 0 {
+                return Err(geometry_error("output padding applies to transposed convolutions only".into()));
+            }
+            (n + pb + pe).checked_sub(k).map(|v| v / s + 1)
+        };
+        size.filter(|&v| v > 0).ok_or_else(|| {
+            geometry_error(format!("axis {a}: size {n} with kernel {k}, stride {s}, pads {pb}+{pe} gives no output"))
+        })
+    }
+
+    /// The `(kernel index, input index)` pairs that output index `o` of axis `a` reads (taps
+    /// falling in the zero padding left out).
+    fn taps(&self, a: usize, o: usize, k: usize, n: usize) -> Vec<(usize, usize)> {
+        let (s, p) = (self.strides[a] as isize, self.pads_begin[a] as isize);
+        (0..k)
+            .filter_map(|kk| {
+                let i = if self.transposed {
+                    // y[o] gathers x[i] w[kk] for o = i s - p + kk.
+                    let t = o as isize + p - kk as isize;
+                    if t.rem_euclid(s) != 0 {
+                        return None;
+                    }
+                    t.div_euclid(s)
+                } else {
+                    o as isize * s - p + kk as isize
+                };
+                (0..n as isize).contains(&i).then_some((kk, i as usize))
+            })
+            .collect()
+    }
+}
+
+/// The 3D convolutions of the cost-volume aggregation (paper Sec. 3.1, Table B1: the 3D
+/// convolutions of the aggregation blocks and the classifiers, the hourglasses' strided
+/// convolutions and their transposed convolutions), with the bias and optionally ReLU:
+///
+/// `out[n,o,z] = act(b[o] + sum_{c,k} W[o,c,k] x[n,c,z s - p + k])` for a convolution,
+/// `out[n,o,z] = act(b[o] + sum_{c,k : z = i s - p + k} W[c,o,k] x[n,c,i])` for a transposed one,
+///
+/// with `z`, `i`, `k`, `s`, `p` triples over D, H, W and zeros outside the input: ONNX `Conv`
+/// and `ConvTranspose` with one group and dilation 1. The network's BatchNormalization is
+/// folded into `W` and `b` by `tes convert` (an affine map per output channel).
+///
+/// Why a kernel of its own: these convolutions have 1 to 36 channels, where ONNX Runtime's
+/// and tract's im2col + GEMM spend more time moving the unrolled input than multiplying it
+/// (about 50 GFLOP/s on a 2-core AVX2 machine, 25 for the transposed ones). Here each output
+/// row is accumulated in registers straight from the input rows: 8 output columns per vector
+/// with the weights broadcast for stride-1 convolutions, 8 output channels per vector with the
+/// input broadcast for the strided and transposed ones.
+///
+/// * `x`: `[N, C_in, D, H, W]`; `w`: `[C_out, C_in, kD, kH, kW]` (transposed: `[C_in, C_out,
+///   ...]`); `b`: `[C_out]`; `out`: [`Conv3dGeometry::output_shape`], overwritten.
+///
+/// Plain IEEE arithmetic (summation order differs from ONNX Runtime's: results agree to
+/// rounding); NaN or infinity in an input propagates to the outputs that read it.
+pub fn conv3d(
+    x: &[f32],
+    x_shape: [usize; 5],
+    w: &[f32],
+    w_shape: [usize; 5],
+    b: &[f32],
+    geometry: &Conv3dGeometry,
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    let out_shape = geometry.output_shape(x_shape, w_shape)?;
+    check_len("Conv3d x", element_count(&x_shape)?, x.len())?;
+    check_len("Conv3d w", element_count(&w_shape)?, w.len())?;
+    check_len("Conv3d b", out_shape[1], b.len())?;
+    check_len("Conv3d output", element_count(&out_shape)?, out.len())?;
+    if out.is_empty() {
+        return Ok(());
+    }
+    let plan = Plan::new(geometry, x_shape, w_shape, out_shape);
+    match level() {
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 | Level::Avx512 => avx2::run(&plan, x, w, b, out),
+        _ => portable(&plan, x, w, b, out),
+    }
+    Ok(())
+}
+
+/// What every path needs: shapes and the taps of each output index along D and H.
+struct Plan<'g> {
+    g: &'g Conv3dGeometry,
+    x: [usize; 5],
+    k: [usize; 3],
+    y: [usize; 5],
+    cin: usize,
+    cout: usize,
+    taps_d: Vec<Vec<(usize, usize)>>,
+    taps_h: Vec<Vec<(usize, usize)>>,
+}
+
+impl<'g> Plan<'g> {
+    fn new(g: &'g Conv3dGeometry, x: [usize; 5], w: [usize; 5], y: [usize; 5]) -> Plan<'g> {
+        let k = [w[2], w[3], w[4]];
+        let (cin, cout) = g.channels(w);
+        let taps_d = (0..y[2]).map(|o| g.taps(0, o, k[0], x[2])).collect();
+        let taps_h = (0..y[3]).map(|o| g.taps(1, o, k[1], x[3])).collect();
+        Plan { g, x, k, y, cin, cout, taps_d, taps_h }
+    }
+
+    fn taps_per_channel(&self) -> usize {
+        self.k[0] * self.k[1] * self.k[2]
+    }
+
+    /// The weight of `(c_out, c_in, tap)`, whichever the layout.
+    fn weight(&self, w: &[f32], co: usize, ci: usize, t: usize) -> f32 {
+        let kk = self.taps_per_channel();
+        if self.g.transposed { w[(ci * self.cout + co) * kk + t] } else { w[(co * self.cin + ci) * kk + t] }
+    }
+
+    /// Output rows `(n, z_d, z_h)`, the unit of parallel work.
+    fn rows(&self) -> usize {
+        self.y[0] * self.y[2] * self.y[3]
+    }
+
+    fn activate(&self, v: f32) -> f32 {
+        if self.g.relu { v.max(0.0) } else { v }
+    }
+
+    /// Runs `row(n, z_d, z_h, outputs)` for every output row in parallel.
+    fn for_each_row(&self, out: &mut [f32], row: impl Fn(usize, usize, usize, &mut OutputRow) + Sync) {
+        let [_, cout, yd, yh, yw] = self.y;
+        let out = DisjointOut::new(out);
+        for_each_task(self.rows(), |r| {
+            let (n, zd, zh) = (r / (yd * yh), r / yh % yd, r % yh);
+            let mut dst =
+                OutputRow { out, first: ((n * cout * yd + zd) * yh + zh) * yw, channel_stride: yd * yh * yw, len: yw };
+            row(n, zd, zh, &mut dst);
+        });
+    }
+}
+
+/// Output row `(n, z_d, z_h)` of every channel: one task's part of the output.
+struct OutputRow {
+    out: DisjointOut,
+    first: usize,
+    channel_stride: usize,
+    len: usize,
+}
+
+impl OutputRow {
+    /// The row's `W'` values of channel `c_out`.
+    fn channel(&mut self, co: usize) -> &mut [f32] {
+        // SAFETY: this row of every channel belongs to one task (`for_each_row`), and `&mut
+        // self` lends one channel's values at a time.
+        unsafe { self.out.slice(self.first + co * self.channel_stride, self.len) }
+    }
+}
+
+/// The portable path: one output value at a time over the same taps (any CPU; the reference
+/// the vector paths are tested against besides an f64 one).
+fn portable(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+    let [_, _, xd, xh, xw] = p.x;
+    let (kh, kw) = (p.k[1], p.k[2]);
+    let taps_w: Vec<_> = (0..p.y[4]).map(|o| p.g.taps(2, o, kw, xw)).collect();
+    p.for_each_row(out, |n, zd, zh, dst| {
+        for (co, &bias) in b.iter().enumerate() {
+            let row = dst.channel(co);
+            for (zw, v) in row.iter_mut().enumerate() {
+                let mut acc = bias;
+                for ci in 0..p.cin {
+                    for &(a, id) in &p.taps_d[zd] {
+                        for &(bb, ih) in &p.taps_h[zh] {
+                            let xrow = &x[(((n * p.cin + ci) * xd + id) * xh + ih) * xw..][..xw];
+                            for &(c, iw) in &taps_w[zw] {
+                                acc += p.weight(w, co, ci, (a * kh + bb) * kw + c) * xrow[iw];
+                            }
+                        }
+                    }
+                }
+                *v = p.activate(acc);
+            }
+        }
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    //! AVX2 + FMA paths (also taken on AVX-512 machines: at these channel counts eight lanes
+    //! already fill the registers with accumulators).
+    //!
+    //! Both paths walk an output row's blocks of columns; a block reads, for every input
+    //! channel and every (D, H) tap, one run of input columns. Where the run lies inside the
+    //! input row the block reads the input itself; at the left and right edges the runs are
+    //! first copied, zero-padded, into a small per-task buffer. The microkernels then read rows
+    //! at offsets checked once per block.
+
+    use super::Plan;
+    use std::arch::x86_64::*;
+
+    pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+        if p.g.transposed || p.g.strides[2] == 1 {
+            // At most 15 of the 16 vector registers: accumulators, inputs, one broadcast (with
+            // all 16 LLVM spills one accumulator every tap).
+            if p.cout <= 2 { columns::<2, 4>(p, x, w, b, out) } else { columns::<6, 2>(p, x, w, b, out) }
+        } else {
+            // The fewest padded lanes; ties to the longer channel vector.
+            let lanes = |v: usize| p.cout.div_ceil(8 * v) * 8 * v;
+            match (1..=3).rev().min_by_key(|&v| lanes(v)).unwrap_or(1) {
+                3 => channels::<3, 3>(p, x, w, b, out),
+                2 => channels::<2, 6>(p, x, w, b, out),
+                _ => channels::<1, 8>(p, x, w, b, out),
+            }
+        }
+    }
+
+    /// Weights as `[channel block][c_in][tap][lanes]`, zeros past `C_out`, and the bias padded
+    /// to whole blocks.
+    fn pack(p: &Plan<'_>, w: &[f32], b: &[f32], lanes: usize) -> (Vec<f32>, Vec<f32>) {
+        let kk = p.taps_per_channel();
+        let blocks = p.cout.div_ceil(lanes);
+        let mut packed = vec![0.0f32; blocks * p.cin * kk * lanes];
+        for co in 0..p.cout {
+            for ci in 0..p.cin {
+                for t in 0..kk {
+                    packed[(((co / lanes) * p.cin + ci) * kk + t) * lanes + co % lanes] = p.weight(w, co, ci, t);
+                }
+            }
+        }
+        let mut bias = vec![0.0f32; blocks * lanes];
+        bias[..p.cout].copy_from_slice(b);
+        (packed, bias)
+    }
+
+    /// Where one block of an output row reads: a run of `len` input columns from column
+    /// `first` (may be negative or run past the row: zeros there) for every input channel and
+    /// (D, H) tap of the row, as offsets into either the input or `scratch`.
+    struct BlockRows {
+        /// `[c_in][tap_d][tap_h]` offsets of the runs.
+        offsets: Vec<usize>,
+        scratch: Vec<f32>,
+    }
+
+    impl BlockRows {
+        fn new() -> BlockRows {
+            BlockRows { offsets: Vec::new(), scratch: Vec::new() }
+        }
+
+        /// The runs of output row `(n, zd, zh)`: the slice they are in and their offsets, each
+        /// checked to have `len` values there.
+        fn prepare<'a>(
+            &'a mut self,
+            p: &Plan<'_>,
+            x: &'a [f32],
+            row: (usize, usize, usize),
+            first: isize,
+            len: usize,
+        ) -> (&'a [f32], &'a [usize]) {
+            let src = if self.fill(p, x, row, first, len) { x } else { &self.scratch[..] };
+            assert!(self.offsets.iter().all(|&o| o + len <= src.len()), "conv3d: a run outside its source");
+            (src, &self.offsets)
+        }
+
+        /// Fills the offsets (and, at an edge, the scratch runs); true where they index `x`.
+        fn fill(
+            &mut self,
+            p: &Plan<'_>,
+            x: &[f32],
+            (n, zd, zh): (usize, usize, usize),
+            first: isize,
+            len: usize,
+        ) -> bool {
+            let [_, _, xd, xh, xw] = p.x;
+            let (td, th) = (&p.taps_d[zd], &p.taps_h[zh]);
+            self.offsets.clear();
+            let row_of = |ci: usize, id: usize, ih: usize| (((n * p.cin + ci) * xd + id) * xh + ih) * xw;
+            if first >= 0 && first as usize + len <= xw {
+                for ci in 0..p.cin {
+                    for &(_, id) in td {
+                        for &(_, ih) in th {
+                            self.offsets.push(row_of(ci, id, ih) + first as usize);
+                        }
+                    }
+                }
+                return true;
+            }
+            let runs = p.cin * td.len() * th.len();
+            self.scratch.clear();
+            self.scratch.resize(runs * len, 0.0);
+            // The columns of the run that are inside the row.
+            let lo = first.max(0) as usize;
+            let hi = ((first + len as isize).max(0) as usize).min(xw);
+            let mut k = 0;
+            for ci in 0..p.cin {
+                for &(_, id) in td {
+                    for &(_, ih) in th {
+                        let dst = k * len;
+                        if lo < hi {
+                            let at = dst + (lo as isize - first) as usize;
+                            self.scratch[at..at + hi - lo].copy_from_slice(&x[row_of(ci, id, ih) + lo..][..hi - lo]);
+                        }
+                        self.offsets.push(dst);
+                        k += 1;
+                    }
+                }
+            }
+            false
+        }
+    }
+
+    /// Offset of each (D, H) tap's weights in a channel's `kD kH kW` taps.
+    fn weight_taps(p: &Plan<'_>, zd: usize, zh: usize) -> Vec<usize> {
+        let (kh, kw) = (p.k[1], p.k[2]);
+        p.taps_d[zd].iter().flat_map(|&(a, _)| p.taps_h[zh].iter().map(move |&(b, _)| (a * kh + b) * kw)).collect()
+    }
+
+    /// A block of output columns of one row: its first column, the first input column it
+    /// reads, how many it reads, and its `(k_w, column within the run)` taps.
+    struct ColumnBlock {
+        z0: usize,
+        first: isize,
+        run: usize,
+        taps: Vec<(usize, usize)>,
+    }
+
+    /// An output row cut into blocks of `per_block` columns that share their taps, and the steps
+    /// between a block's columns in the output and in the input: consecutive columns reading
+    /// every `s`-th input column for a convolution, every `s`-th column (one phase `z mod s`)
+    /// reading consecutive input columns for a transposed one.
+    fn column_blocks(p: &Plan<'_>, per_block: usize) -> (Vec<ColumnBlock>, usize, usize) {
+        let (s, pad) = (p.g.strides[2], p.g.pads_begin[2] as isize);
+        let (in_step, out_step) = if p.g.transposed { (1, s) } else { (s, 1) };
+        let mut blocks = Vec::new();
+        for phase in 0..out_step {
+            let mut z = phase;
+            while z < p.y[4] {
+                // (k_w, input column read by the block's first output column).
+                let taps: Vec<(usize, isize)> = (0..p.k[2])
+                    .filter_map(|kw| {
+                        if p.g.transposed {
+                            let t = z as isize + pad - kw as isize;
+                            (t.rem_euclid(s as isize) == 0).then(|| (kw, t.div_euclid(s as isize)))
+                        } else {
+                            Some((kw, (z * s) as isize - pad + kw as isize))
+                        }
+                    })
+                    .collect();
+                let first = taps.iter().map(|&(_, i)| i).min().unwrap_or(0);
+                let last = taps.iter().map(|&(_, i)| i).max().unwrap_or(0) + ((per_block - 1) * in_step) as isize;
+                let taps = taps.into_iter().map(|(kw, i)| (kw, (i - first) as usize)).collect();
+                blocks.push(ColumnBlock { z0: z, first, run: (last - first + 1) as usize, taps });
+                z += per_block * out_step;
+            }
+        }
+        (blocks, in_step, out_step)
+    }
+
+    /// Where each run's weights start in a packed channel block, in the order of
+    /// [`BlockRows`]' runs (`[c_in][tap_d][tap_h]`).
+    fn run_weights(p: &Plan<'_>, zd: usize, zh: usize, lanes: usize) -> Vec<usize> {
+        let kk = p.taps_per_channel();
+        let wtaps = weight_taps(p, zd, zh);
+        (0..p.cin).flat_map(|ci| wtaps.iter().map(move |&wt| (ci * kk + wt) * lanes)).collect()
+    }
+
+    /// Stride 1 along W, or a transposed convolution: `C` output channels times `PV` vectors
+    /// of 8 output columns in registers; each tap loads `PV` input vectors and broadcasts `C`
+    /// weights. The columns of a block are consecutive (a convolution) or every `s`-th one (a
+    /// transposed convolution: the columns of one phase `z mod s` share their taps and read
+    /// consecutive input columns).
+    fn columns<const C: usize, const PV: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+        let yw = p.y[4];
+        let kk = p.taps_per_channel();
+        let px = PV * 8;
+        // Input step 1: stride 1 or transposed (`run`'s dispatch).
+        let (blocks, _, out_step) = column_blocks(p, px);
+        let blocks_c = p.cout.div_ceil(C);
+        let (packed, bias) = pack(p, w, b, C);
+        p.for_each_row(out, |n, zd, zh, dst| {
+            let mut rows = BlockRows::new();
+            let weights = run_weights(p, zd, zh, C);
+            let mut tile = [[0.0f32; 32]; C];
+            for ColumnBlock { z0, first, run, taps } in &blocks {
+                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+                for bc in 0..blocks_c {
+                    let wpk = &packed[bc * p.cin * kk * C..][..p.cin * kk * C];
+                    // SAFETY: AVX2 and FMA are present (`level`); every run read is inside
+                    // `src` (checked by `prepare`; a tap reads `8 PV` values from its column,
+                    // within the run), every weight inside `wpk` (a whole block).
+                    unsafe {
+                        columns_tile::<C, PV>(
+                            p.g.relu,
+                            src,
+                            offsets,
+                            wpk,
+                            &weights,
+                            taps,
+                            &bias[bc * C..][..C],
+                            &mut tile,
+                        )
+                    };
+                    let count = px.min((yw - z0).div_ceil(out_step));
+                    for (c, t) in tile.iter().enumerate().take(p.cout.saturating_sub(bc * C).min(C)) {
+                        let row = dst.channel(bc * C + c);
+                        if out_step == 1 {
+                            row[*z0..z0 + count].copy_from_slice(&t[..count]);
+                        } else {
+                            for (j, &v) in t[..count].iter().enumerate() {
+                                row[z0 + j * out_step] = v;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn columns_tile<const C: usize, const PV: usize>(
+        relu: bool,
+        src: &[f32],
+        offsets: &[usize],
+        packed: &[f32],
+        weights: &[usize],
+        taps_w: &[(usize, usize)],
+        bias: &[f32],
+        tile: &mut [[f32; 32]; C],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); PV]; C];
+        for (&xo, &wo) in offsets.iter().zip(weights) {
+            // SAFETY: the caller checked each run from `xo` inside `src` (`BlockRows::prepare`).
+            let row = unsafe { src.as_ptr().add(xo) };
+            // SAFETY: each run's `kW C` weights from `wo` are inside the packed block.
+            let wrow = unsafe { packed.as_ptr().add(wo) };
+            for &(c, col) in taps_w {
+                let mut xv = [_mm256_setzero_ps(); PV];
+                for (v, xv) in xv.iter_mut().enumerate() {
+                    // SAFETY: col + 8 v + 7 is within the run (its length covers each tap's
+                    // column plus 8 PV values).
+                    *xv = unsafe { _mm256_loadu_ps(row.add(col + 8 * v)) };
+                }
+                for (cc, acc) in acc.iter_mut().enumerate() {
+                    // SAFETY: c C + cc < kW C, inside the run's weights.
+                    let wb = unsafe { _mm256_broadcast_ss(&*wrow.add(c * C + cc)) };
+                    for v in 0..PV {
+                        acc[v] = _mm256_fmadd_ps(wb, xv[v], acc[v]);
+                    }
+                }
+            }
+        }
+        for (cc, acc) in acc.iter().enumerate() {
+            let bv = _mm256_set1_ps(bias[cc]);
+            for (v, &a) in acc.iter().enumerate() {
+                let mut r = _mm256_add_ps(a, bv);
+                if relu {
+                    r = _mm256_max_ps(r, _mm256_setzero_ps());
+                }
+                // SAFETY: 8 v + 7 < 8 PV <= 32.
+                unsafe { _mm256_storeu_ps(tile[cc].as_mut_ptr().add(8 * v), r) };
+            }
+        }
+    }
+
+    /// Strided convolutions: `V` vectors of 8 output channels times `P` output columns in
+    /// registers; each tap loads `V` weight vectors and broadcasts `P` inputs, read at the
+    /// stride (any [`column_blocks`], transposed ones too, but `run` sends those to `columns`).
+    fn channels<const V: usize, const P: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+        let yw = p.y[4];
+        let kk = p.taps_per_channel();
+        let (blocks, in_step, out_step) = column_blocks(p, P);
+        let lanes = 8 * V;
+        let blocks_c = p.cout.div_ceil(lanes);
+        let (packed, bias) = pack(p, w, b, lanes);
+        p.for_each_row(out, |n, zd, zh, dst| {
+            let mut rows = BlockRows::new();
+            let weights = run_weights(p, zd, zh, lanes);
+            let mut tile = [[0.0f32; 24]; P];
+            for ColumnBlock { z0, first, run, taps } in &blocks {
+                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+                for bc in 0..blocks_c {
+                    let used = p.cout.saturating_sub(bc * lanes).min(lanes);
+                    let wpk = &packed[bc * p.cin * kk * lanes..][..p.cin * kk * lanes];
+                    // SAFETY: AVX2 and FMA are present (`level`); every run read is inside
+                    // `src` (checked by `prepare`; a tap's last read is within its run), every weight
+                    // inside `wpk` (a whole block).
+                    unsafe {
+                        channels_tile::<V, P>(
+                            p.g.relu,
+                            src,
+                            offsets,
+                            wpk,
+                            &weights,
+                            taps,
+                            in_step,
+                            &bias[bc * lanes..][..lanes],
+                            &mut tile,
+                        )
+                    };
+                    for (j, t) in tile.iter().enumerate() {
+                        let z = z0 + j * out_step;
+                        if z >= yw {
+                            break;
+                        }
+                        for (c, &v) in t.iter().enumerate().take(used) {
+                            dst.channel(bc * lanes + c)[z] = v;
+                        }
+                    }
+                }
+            }
+        });
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn channels_tile<const V: usize, const P: usize>(
+        relu: bool,
+        src: &[f32],
+        offsets: &[usize],
+        packed: &[f32],
+        weights: &[usize],
+        taps_w: &[(usize, usize)],
+        in_step: usize,
+        bias: &[f32],
+        tile: &mut [[f32; 24]; P],
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); V]; P];
+        for (&xo, &wo) in offsets.iter().zip(weights) {
+            // SAFETY: the caller checked each run from `xo` inside `src` (`BlockRows::prepare`).
+            let row = unsafe { src.as_ptr().add(xo) };
+            // SAFETY: each run's `kW 8 V` weights from `wo` are inside the packed block.
+            let wrow = unsafe { packed.as_ptr().add(wo) };
+            for &(c, col) in taps_w {
+                let mut wv = [_mm256_setzero_ps(); V];
+                for (v, wv) in wv.iter_mut().enumerate() {
+                    // SAFETY: (c V + v) 8 + 7 < kW 8 V, inside the run's weights.
+                    *wv = unsafe { _mm256_loadu_ps(wrow.add((c * V + v) * 8)) };
+                }
+                // SAFETY: a tap reads its run at `col + j in_step`, at most the run's last value.
+                let xs = unsafe { row.add(col) };
+                for (j, acc) in acc.iter_mut().enumerate() {
+                    // SAFETY: as for `xs`.
+                    let xb = unsafe { _mm256_broadcast_ss(&*xs.add(j * in_step)) };
+                    for v in 0..V {
+                        acc[v] = _mm256_fmadd_ps(xb, wv[v], acc[v]);
+                    }
+                }
+            }
+        }
+        for (j, acc) in acc.iter().enumerate() {
+            for (v, &a) in acc.iter().enumerate() {
+                // SAFETY: 8 v + 7 < 8 V = bias.len() <= 24 = tile[j].len().
+                unsafe {
+                    let mut r = _mm256_add_ps(a, _mm256_loadu_ps(bias.as_ptr().add(8 * v)));
+                    if relu {
+                        r = _mm256_max_ps(r, _mm256_setzero_ps());
+                    }
+                    _mm256_storeu_ps(tile[j].as_mut_ptr().add(8 * v), r);
+                }
+            }
+        }
+    }
+}
+
+/// The convolution operators of domain `tes`: ONNX's 5-D `Conv` and `ConvTranspose` (one
+/// group, dilation 1), with a following BatchNormalization folded into the weights and a
+/// following ReLU fused, as `tes convert` lowers them (`tes_model::lower`). Not paper operators
+/// and not cut points: they run inside the subgraphs, on [`conv3d`].
+///
+/// Inputs `x [N, C_in, D, H, W]`, `w` (`[C_out, C_in, kD, kH, kW]`, transposed `[C_in, C_out,
+/// ...]`), `b [C_out]`; attributes `strides` (3 ints), `pads` (6: begin D H W, end D H W, as
+/// ONNX), `output_padding` (3, `ConvTranspose3d` only, default zeros), `relu` (int, 0 or 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ConvOperator {
+    /// The ONNX op type.
+    pub name: &'static str,
+    /// What ONNX op it lowers.
+    pub lowers: &'static str,
+    pub transposed: bool,
+}
+
+/// The version of domain `tes` that defines them.
+pub const CONV_SINCE_VERSION: i64 = 1;
+
+/// `Conv3d` and `ConvTranspose3d`.
+pub const CONV_OPERATORS: [ConvOperator; 2] = [
+    ConvOperator { name: "Conv3d", lowers: "Conv", transposed: false },
+    ConvOperator { name: "ConvTranspose3d", lowers: "ConvTranspose", transposed: true },
+];
+
+/// The entry of the convolution operator `name`, if it is one.
+pub fn conv_operator(name: &str) -> Option<&'static ConvOperator> {
+    CONV_OPERATORS.iter().find(|op| op.name == name)
+}
+
+impl ConvOperator {
+    /// Input names, in order.
+    pub const INPUTS: [&'static str; 3] = ["x", "w", "b"];
+
+    /// The geometry from the node's attributes as read by an adapter (`None`: absent).
+    pub fn geometry(
+        &self,
+        strides: Option<Vec<i64>>,
+        pads: Option<Vec<i64>>,
+        output_padding: Option<Vec<i64>>,
+        relu: Option<i64>,
+    ) -> Result<Conv3dGeometry, KernelError> {
+        let name = self.name;
+        let ints = |attr: &'static str, v: Option<Vec<i64>>, len: usize, default: Option<i64>| {
+            let v = match (v, default) {
+                (Some(v), _) => v,
+                (None, Some(d)) => vec![d; len],
+                (None, None) => {
+                    return Err(KernelError::Attribute { op: name, name: attr, message: "missing".into() });
+                }
+            };
+            if v.len() != len || v.iter().any(|&x| x < 0) {
+                return Err(KernelError::Attribute {
+                    op: name,
+                    name: attr,
+                    message: format!("must be {len} non-negative ints, got {v:?}"),
+                });
+            }
+            Ok(v.into_iter().map(|x| x as usize).collect::<Vec<usize>>())
+        };
+        let strides = ints("strides", strides, 3, None)?;
+        let pads = ints("pads", pads, 6, None)?;
+        let output_padding = if self.transposed {
+            ints("output_padding", output_padding, 3, Some(0))?
+        } else if output_padding.is_some() {
+            return Err(KernelError::Attribute { op: name, name: "output_padding", message: "Conv3d has none".into() });
+        } else {
+            vec![0; 3]
+        };
+        let relu = match relu.unwrap_or(0) {
+            0 => false,
+            1 => true,
+            v => {
+                return Err(KernelError::Attribute {
+                    op: name,
+                    name: "relu",
+                    message: format!("must be 0 or 1, got {v}"),
+                });
+            }
+        };
+        let three = |v: &[usize]| [v[0], v[1], v[2]];
+        Ok(Conv3dGeometry {
+            strides: three(&strides),
+            pads_begin: three(&pads[..3]),
+            pads_end: three(&pads[3..]),
+            output_padding: three(&output_padding),
+            transposed: self.transposed,
+            relu,
+        })
+    }
+
+    /// Checks input shapes (`-1`: not known yet) and gives the output shape, `-1` where it
+    /// depends on an unknown dimension.
+    pub fn infer(&self, g: &Conv3dGeometry, shapes: &[&[i64]]) -> Result<Vec<i64>, KernelError> {
+        if shapes.len() != 3 {
+            return Err(KernelError::Arity { op: self.name, expected: 3, got: shapes.len() });
+        }
+        for (i, (&s, rank)) in shapes.iter().zip([5, 5, 1]).enumerate() {
+            if s.len() != rank {
+                return Err(KernelError::Rank {
+                    op: self.name,
+                    input: Self::INPUTS[i],
+                    expected: rank,
+                    got: s.to_vec(),
+                });
+            }
+        }
+        let (x, w, b) = (shapes[0], shapes[1], shapes[2]);
+        if w.iter().any(|&d| d < 0) {
+            return Err(KernelError::UnknownDim { op: self.name, input: "w", got: w.to_vec() });
+        }
+        let ws = [w[0], w[1], w[2], w[3], w[4]].map(|d| d as usize);
+        let (cin, cout) = g.channels(ws);
+        if x[1] >= 0 && x[1] as usize != cin {
+            return Err(geometry_error(format!("input has {} channels, the weights {ws:?} take {cin}", x[1])));
+        }
+        if b[0] >= 0 && b[0] as usize != cout {
+            return Err(KernelError::Shape {
+                op: self.name,
+                input: "b",
+                expected: format!("[{cout}]"),
+                got: b.to_vec(),
+            });
+        }
+        let mut out = vec![x[0], cout as i64];
+        for a in 0..3 {
+            let n = x[2 + a];
+            out.push(if n < 0 { -1 } else { g.axis_output(a, n as usize, ws[2 + a])? as i64 });
+        }
+        Ok(out)
+    }
+
+    /// Checks concrete input shapes (every dimension known) and gives the call to make.
+    pub fn check(&self, g: &Conv3dGeometry, shapes: &[&[i64]]) -> Result<ConvCall, KernelError> {
+        let out = self.infer(g, shapes)?;
+        for (i, s) in shapes.iter().enumerate() {
+            if s.iter().any(|&d| d < 0) {
+                return Err(KernelError::UnknownDim { op: self.name, input: Self::INPUTS[i], got: s.to_vec() });
+            }
+        }
+        let five = |s: &[i64]| [s[0], s[1], s[2], s[3], s[4]].map(|d| d as usize);
+        let output_shape = five(&out);
+        element_count(&output_shape)?;
+        Ok(ConvCall { geometry: *g, x_shape: five(shapes[0]), w_shape: five(shapes[1]), output_shape })
+    }
+}
+
+/// A convolution whose input shapes passed [`ConvOperator::check`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvCall {
+    geometry: Conv3dGeometry,
+    x_shape: [usize; 5],
+    w_shape: [usize; 5],
+    /// The output's shape.
+    pub output_shape: [usize; 5],
+}
+
+impl ConvCall {
+    /// Runs [`conv3d`] into `out` (of [`output_shape`](Self::output_shape)).
+    pub fn run(&self, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) -> Result<(), KernelError> {
+        conv3d(x, self.x_shape, w, self.w_shape, b, &self.geometry, out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::levels;
+
+    fn lcg(seed: u32, len: usize) -> Vec<f32> {
+        let mut s = seed;
+        (0..len)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// The definition, in f64, written from ONNX's: scatter each input value through the
+    /// kernel (transposed) or gather it (convolution), zeros outside.
+    fn reference(x: &[f32], xs: [usize; 5], w: &[f32], ws: [usize; 5], b: &[f32], g: &Conv3dGeometry) -> Vec<f32> {
+        let ys = g.output_shape(xs, ws).unwrap();
+        let (cin, cout) = g.channels(ws);
+        let mut y = vec![0f64; ys.iter().product()];
+        let idx = |s: [usize; 5], i: [usize; 5]| (((i[0] * s[1] + i[1]) * s[2] + i[2]) * s[3] + i[3]) * s[4] + i[4];
+        for n in 0..xs[0] {
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for kd in 0..ws[2] {
+                        for kh in 0..ws[3] {
+                            for kw in 0..ws[4] {
+                                let wv = if g.transposed {
+                                    w[idx(ws, [ci, co, kd, kh, kw])]
+                                } else {
+                                    w[idx(ws, [co, ci, kd, kh, kw])]
+                                };
+                                let kern = [kd, kh, kw];
+                                if g.transposed {
+                                    // Scatter: input i lands on output i s - p + k.
+                                    for i in 0..xs[2] * xs[3] * xs[4] {
+                                        let ii = [i / (xs[3] * xs[4]), i / xs[4] % xs[3], i % xs[4]];
+                                        let o: Vec<isize> = (0..3)
+                                            .map(|a| {
+                                                (ii[a] * g.strides[a] + kern[a]) as isize - g.pads_begin[a] as isize
+                                            })
+                                            .collect();
+                                        if (0..3).all(|a| (0..ys[2 + a] as isize).contains(&o[a])) {
+                                            let xv = x[idx(xs, [n, ci, ii[0], ii[1], ii[2]])];
+                                            y[idx(ys, [n, co, o[0] as usize, o[1] as usize, o[2] as usize])] +=
+                                                wv as f64 * xv as f64;
+                                        }
+                                    }
+                                } else {
+                                    for o in 0..ys[2] * ys[3] * ys[4] {
+                                        let oo = [o / (ys[3] * ys[4]), o / ys[4] % ys[3], o % ys[4]];
+                                        let i: Vec<isize> = (0..3)
+                                            .map(|a| {
+                                                (oo[a] * g.strides[a] + kern[a]) as isize - g.pads_begin[a] as isize
+                                            })
+                                            .collect();
+                                        if (0..3).all(|a| (0..xs[2 + a] as isize).contains(&i[a])) {
+                                            let xv = x[idx(xs, [n, ci, i[0] as usize, i[1] as usize, i[2] as usize])];
+                                            y[idx(ys, [n, co, oo[0], oo[1], oo[2]])] += wv as f64 * xv as f64;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let plane = ys[2] * ys[3] * ys[4];
+        y.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let v = v + b[i / plane % cout] as f64;
+                (if g.relu { v.max(0.0) } else { v }) as f32
+            })
+            .collect()
+    }
+
+    fn geometry(s: usize, p: usize, transposed: bool, relu: bool) -> Conv3dGeometry {
+        Conv3dGeometry {
+            strides: [s; 3],
+            pads_begin: [p; 3],
+            pads_end: [p; 3],
+            output_padding: [0; 3],
+            transposed,
+            relu,
+        }
+    }
+
+    /// Every path this CPU runs against the f64 definition.
+    fn check(xs: [usize; 5], ws: [usize; 5], g: Conv3dGeometry) {
+        let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+        let ys = g.output_shape(xs, ws).unwrap();
+        let b = lcg(3, ys[1]);
+        let want = reference(&x, xs, &w, ws, &b, &g);
+        for l in levels() {
+            let p = Plan::new(&g, xs, ws, ys);
+            let mut y = vec![f32::NAN; want.len()];
+            match l {
+                #[cfg(target_arch = "x86_64")]
+                Level::Avx2 | Level::Avx512 => avx2::run(&p, &x, &w, &b, &mut y),
+                _ => portable(&p, &x, &w, &b, &mut y),
+            }
+            let tol = 1e-5 * (ws[1] * ws[2] * ws[3] * ws[4]) as f32;
+            for (i, (a, e)) in y.iter().zip(&want).enumerate() {
+                assert!((a - e).abs() <= tol, "{l:?} {xs:?} {ws:?} {g:?}: out[{i}] = {a}, want {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn stride_one_convolutions_match_the_definition() {
+        // Channel counts below, at and above a register block; widths around 8 and 16 lanes.
+        for (cin, cout, w) in [(3, 1, 7), (5, 2, 16), (4, 5, 17), (12, 12, 29), (2, 9, 3)] {
+            check([1, cin, 4, 5, w], [cout, cin, 3, 3, 3], geometry(1, 1, false, false));
+        }
+        check([2, 3, 3, 4, 9], [4, 3, 1, 3, 2], geometry(1, 0, false, true));
+        // Wide rows: blocks that read the input itself between the padded edges, for each
+        // register shape (2, 3, 5 and 12 output channels).
+        for cout in [2, 3, 5, 12] {
+            check([1, 3, 3, 3, 75], [cout, 3, 3, 3, 3], geometry(1, 1, false, true));
+        }
+    }
+
+    #[test]
+    fn strided_convolutions_match_the_definition() {
+        // The MVSEC hourglass (7^3, stride 3, pads 2) and DSEC-style 3^3 stride 2.
+        check([1, 4, 9, 10, 23], [24, 4, 7, 7, 7], geometry(3, 2, false, true));
+        check([1, 6, 6, 7, 13], [10, 6, 3, 3, 3], geometry(2, 1, false, false));
+        check([1, 3, 7, 7, 90], [17, 3, 7, 7, 7], geometry(3, 2, false, false));
+    }
+
+    #[test]
+    fn transposed_convolutions_match_the_definition() {
+        check([1, 8, 3, 4, 7], [8, 12, 7, 7, 7], geometry(3, 2, true, false));
+        check([1, 5, 3, 3, 5], [5, 3, 3, 3, 3], geometry(2, 1, true, true));
+        check([1, 3, 2, 3, 40], [3, 12, 7, 7, 7], geometry(3, 2, true, false));
+        let mut g = geometry(2, 1, true, false);
+        g.output_padding = [1, 0, 1];
+        check([1, 3, 3, 4, 6], [3, 17, 3, 3, 3], g);
+    }
+
+    #[test]
+    fn a_hand_computed_case() {
+        // 1 channel, 1 x 1 x 3 input [1, 2, 3], kernel 1 x 1 x 3 [1, 10, 100], pads 1: each
+        // output is its neighbours weighted, zeros outside; bias 0.5; ReLU keeps all positive.
+        let g = Conv3dGeometry {
+            strides: [1; 3],
+            pads_begin: [0, 0, 1],
+            pads_end: [0, 0, 1],
+            ..geometry(1, 0, false, true)
+        };
+        let mut y = [0.0; 3];
+        conv3d(&[1.0, 2.0, 3.0], [1, 1, 1, 1, 3], &[1.0, 10.0, 100.0], [1, 1, 1, 1, 3], &[0.5], &g, &mut y).unwrap();
+        assert_eq!(y, [210.5, 321.5, 32.5]);
+        // Transposed, stride 2: [1, 2] scattered through [1, 10, 100] at 0 and 2, no pads.
+        let g = Conv3dGeometry { transposed: true, strides: [1, 1, 2], ..geometry(1, 0, true, false) };
+        let mut y = [0.0; 5];
+        conv3d(&[1.0, 2.0], [1, 1, 1, 1, 2], &[1.0, 10.0, 100.0], [1, 1, 1, 1, 3], &[0.0], &g, &mut y).unwrap();
+        assert_eq!(y, [1.0, 10.0, 102.0, 20.0, 200.0]);
+    }
+
+    #[test]
+    fn attributes_give_the_geometry_and_the_output_shape() {
+        let [conv, transposed] = CONV_OPERATORS;
+        let g = conv.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), None, Some(1)).unwrap();
+        assert_eq!(g, Conv3dGeometry { relu: true, ..geometry(3, 2, false, true) });
+        // The MVSEC hourglass: 12 x 66 x 87 -> 4 x 22 x 29 and back.
+        assert_eq!(conv.infer(&g, &[&[1, 12, 12, 66, 87], &[24, 12, 7, 7, 7], &[24]]).unwrap(), [1, 24, 4, 22, 29]);
+        assert_eq!(conv.infer(&g, &[&[-1, 12, 12, -1, 87], &[24, 12, 7, 7, 7], &[-1]]).unwrap(), [-1, 24, 4, -1, 29]);
+        let t = transposed.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), Some(vec![0, 1, 0]), None).unwrap();
+        assert_eq!(
+            transposed.infer(&t, &[&[1, 24, 4, 22, 29], &[24, 12, 7, 7, 7], &[12]]).unwrap(),
+            [1, 12, 12, 67, 87]
+        );
+        for bad in [
+            conv.geometry(Some(vec![1, 1]), Some(vec![0; 6]), None, None),
+            conv.geometry(Some(vec![1; 3]), None, None, None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), Some(vec![0; 3]), None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), None, Some(2)),
+            conv.geometry(Some(vec![1; 3]), Some(vec![-1; 6]), None, None),
+        ] {
+            assert!(matches!(bad, Err(KernelError::Attribute { .. })), "{bad:?}");
+        }
+        assert!(matches!(
+            conv.infer(&g, &[&[1, 12, 12, 66, 87], &[24, 12, 7, 7, 7], &[23]]),
+            Err(KernelError::Shape { .. })
+        ));
+        assert!(matches!(
+            conv.infer(&g, &[&[1, 12, 12, 66], &[24, 12, 7, 7, 7], &[24]]),
+            Err(KernelError::Rank { .. })
+        ));
+        assert!(matches!(
+            conv.infer(&g, &[&[1, 11, 12, 66, 87], &[24, 12, 7, 7, 7], &[24]]),
+            Err(KernelError::Geometry { .. })
+        ));
+        assert_eq!(conv_operator("ConvTranspose3d"), Some(&transposed));
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_refused() {
+        let g = geometry(1, 1, false, false);
+        let mut y = vec![0.0; 8];
+        let e = conv3d(&[0.0; 8], [1, 1, 2, 2, 2], &[0.0; 27], [1, 2, 3, 3, 3], &[0.0], &g, &mut y).unwrap_err();
+        assert!(matches!(e, KernelError::Geometry { .. }), "{e}");
+        let e = conv3d(&[0.0; 8], [1, 1, 2, 2, 2], &[0.0; 27], [1, 1, 3, 3, 3], &[0.0], &g, &mut y[..7]).unwrap_err();
+        assert!(matches!(e, KernelError::BufferLength { .. }), "{e}");
+        let small = geometry(1, 0, false, false);
+        assert!(small.output_shape([1, 1, 2, 2, 2], [1, 1, 3, 3, 3]).is_err());
+        let zero_stride = geometry(0, 0, false, false);
+        assert!(zero_stride.output_shape([1, 1, 2, 2, 2], [1, 1, 1, 1, 1]).is_err());
+    }
+}
