@@ -46,18 +46,19 @@ pub fn environment(explicit: Option<&Path>) -> Result<ort::environment::Environm
 }
 
 /// Registers one CPU arena allocator in the environment, which every session uses
-/// (`session.use_env_allocators`), growing by what is asked rather than by powers of two.
+/// (`session.use_env_allocators`), growing by powers of two.
 ///
 /// Why: a split package runs several sessions one after another, and by default each keeps an
-/// arena of its own, sized by doubling; for MVSEC that held ~125 MB more than a frame needs
-/// (docs/runtime.md, memory). Without any arena, large buffers go back to the system and are
-/// faulted in again every frame (~17 % slower).
+/// arena of its own; for MVSEC that held ~125 MB more than a frame needs (docs/runtime.md,
+/// memory). Without any arena, large buffers go back to the system and are faulted in again
+/// every frame (~17 % slower). Growing by exactly what is asked fragments the arena with the
+/// DSEC network's volumes of ever different sizes (peak 2.3 GB instead of 1.8).
 fn register_shared_arena(env: &ort::environment::Environment) -> std::result::Result<(), ort::Error> {
     use ort::AsPointer;
     use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
     let api = ort::api();
     let keys = [c"arena_extend_strategy".as_ptr()];
-    let values = [1usize]; // kSameAsRequested
+    let values = [0usize]; // kNextPowerOfTwo
     let mut cfg = std::ptr::null_mut();
     let info = MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Arena, MemoryType::Default)?;
     // SAFETY: plain ONNX Runtime C API calls on live objects: the key/value arrays outlive the
