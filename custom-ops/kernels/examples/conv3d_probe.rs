@@ -1,5 +1,13 @@
+//! The `tes` 3D convolution kernel alone at the networks' shapes, best of 30 calls (the
+//! quickest time is the least disturbed by this VM's drift); docs/runtime.md quotes it.
+//!
+//! ```text
+//! cargo run --release -p tes-kernels --example conv3d_probe
+//! ```
+
 use std::time::Instant;
 use tes_kernels::{Conv3dGeometry, conv3d};
+
 fn main() {
     rayon::ThreadPoolBuilder::new().num_threads(2).build_global().unwrap();
     for (name, xs, ws, s, p, t) in [
@@ -29,11 +37,9 @@ fn main() {
             conv3d(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
             best = best.min(t0.elapsed().as_secs_f64());
         }
-        let macs = if t {
-            xs.iter().product::<usize>() * ws[1] * 27 * ws[2].pow(3) / 27
-        } else {
-            ys.iter().product::<usize>() * ws[1] * ws[2].pow(3)
-        };
+        // Every input value meets C_out k^3 weights (transposed); every output value C_in k^3.
+        let cells = if t { xs.iter().product::<usize>() } else { ys.iter().product::<usize>() };
+        let macs = cells * ws[1] * ws[2].pow(3);
         println!("{name}: min {:.2} ms  {:.0} GF/s", best * 1e3, 2.0 * macs as f64 / best / 1e9);
     }
 }
