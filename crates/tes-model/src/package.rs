@@ -238,19 +238,14 @@ pub fn convert(model_path: &Path, out: &Path, opts: &ConvertOptions) -> Result<C
     let model = std::fs::read(model_path).map_err(io_err(model_path))?;
     let weights = opts.weights.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
     let golden = opts.golden.as_ref().map(|p| std::fs::read(p).map_err(io_err(p))).transpose()?;
-    let pkg = convert_bytes_typed(
-        &model,
-        weights.as_deref(),
-        golden.as_deref(),
-        opts.tensor_types.as_ref(),
-        !opts.standard_conv3d,
-    )
+    let types = opts.tensor_types.as_ref();
+    let pkg = convert_bytes_typed(&model, weights.as_deref(), golden.as_deref(), types, !opts.standard_conv3d)
         .map_err(|e| match e {
-        PackageError::Golden { message, .. } => {
-            PackageError::Golden { path: opts.golden.clone().unwrap_or_default(), message }
-        }
-        e => e,
-    })?;
+            PackageError::Golden { message, .. } => {
+                PackageError::Golden { path: opts.golden.clone().unwrap_or_default(), message }
+            }
+            e => e,
+        })?;
     write_dir(&pkg, out)?;
     Ok(pkg)
 }

@@ -72,14 +72,14 @@ impl Plan {
         expose: &[&str],
     ) -> Result<Plan> {
         let m = &pkg.manifest;
-        let make_graph = |file: &str, custom_ops: bool, outputs: &mut Vec<String>| -> Result<Graph> {
+        let make_graph = |file: &str, fused: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
-            // A subgraph whose 5-D convolutions `tes convert` lowered to `tes::Conv3d` needs the
-            // `tes` operators registered too.
-            let tes_ops = custom_ops || proto.opset_import.iter().any(|o| o.domain == "tes");
+            // The fused graph's custom nodes, and the subgraphs' 5-D convolutions that `tes
+            // convert` lowered to `tes::Conv3d`: a graph that imports domain `tes` gets its ops.
+            let tes_ops = proto.opset_import.iter().any(|o| o.domain == "tes");
             let mut bytes = bytes;
-            if custom_ops && ort_config.is_none() {
+            if fused && ort_config.is_none() {
                 // The fused graph carries few shapes; the subgraphs' value infos give tract
                 // the static shapes it needs to fold shape-dependent `If`s.
                 add_subgraph_value_infos(pkg, &mut proto)?;

@@ -250,7 +250,7 @@ mod avx2 {
     //! first copied, zero-padded, into a small per-task buffer. The microkernels then read rows
     //! at offsets checked once per block.
 
-    use super::Plan;
+    use super::{OutputRow, Plan};
     use std::arch::x86_64::*;
 
     pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
@@ -418,6 +418,65 @@ mod avx2 {
         (0..p.cin).flat_map(|ci| wtaps.iter().map(move |&wt| (ci * kk + wt) * lanes)).collect()
     }
 
+    /// What a tile of [`drive`] reads and where it writes: the block's runs and their weights
+    /// (one packed block of `lanes` output channels from `first_channel`), the block's taps and
+    /// its first output column, and the steps between its columns in the input and the output.
+    struct Tile<'a> {
+        src: &'a [f32],
+        offsets: &'a [usize],
+        packed: &'a [f32],
+        weights: &'a [usize],
+        taps: &'a [(usize, usize)],
+        bias: &'a [f32],
+        first_channel: usize,
+        z0: usize,
+        in_step: usize,
+        out_step: usize,
+    }
+
+    /// The loop both tilings share: weights packed in blocks of `lanes` output channels, every
+    /// output row (in parallel) cut into [`column_blocks`] of `per_block` columns, each block's
+    /// runs prepared once and handed, with each channel block's weights, to `tile`, which
+    /// computes and stores them.
+    #[allow(clippy::too_many_arguments)]
+    fn drive(
+        p: &Plan<'_>,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        out: &mut [f32],
+        lanes: usize,
+        per_block: usize,
+        tile: impl Fn(&Tile<'_>, &mut OutputRow) + Sync,
+    ) {
+        let kk = p.taps_per_channel();
+        let (blocks, in_step, out_step) = column_blocks(p, per_block);
+        let (packed, bias) = pack(p, w, b, lanes);
+        let block_len = p.cin * kk * lanes;
+        p.for_each_row(out, |n, zd, zh, dst| {
+            let mut rows = BlockRows::new();
+            let weights = run_weights(p, zd, zh, lanes);
+            for ColumnBlock { z0, first, run, taps } in &blocks {
+                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+                for bc in 0..p.cout.div_ceil(lanes) {
+                    let t = Tile {
+                        src,
+                        offsets,
+                        packed: &packed[bc * block_len..][..block_len],
+                        weights: &weights,
+                        taps,
+                        bias: &bias[bc * lanes..][..lanes],
+                        first_channel: bc * lanes,
+                        z0: *z0,
+                        in_step,
+                        out_step,
+                    };
+                    tile(&t, dst);
+                }
+            }
+        });
+    }
+
     /// Stride 1 along W, or a transposed convolution: `C` output channels times `PV` vectors
     /// of 8 output columns in registers; each tap loads `PV` input vectors and broadcasts `C`
     /// weights. The columns of a block are consecutive (a convolution) or every `s`-th one (a
@@ -425,45 +484,23 @@ mod avx2 {
     /// consecutive input columns).
     fn columns<const C: usize, const PV: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
         let yw = p.y[4];
-        let kk = p.taps_per_channel();
         let px = PV * 8;
-        // Input step 1: stride 1 or transposed (`run`'s dispatch).
-        let (blocks, _, out_step) = column_blocks(p, px);
-        let blocks_c = p.cout.div_ceil(C);
-        let (packed, bias) = pack(p, w, b, C);
-        p.for_each_row(out, |n, zd, zh, dst| {
-            let mut rows = BlockRows::new();
-            let weights = run_weights(p, zd, zh, C);
+        drive(p, x, w, b, out, C, px, |t, dst| {
             let mut tile = [[0.0f32; 32]; C];
-            for ColumnBlock { z0, first, run, taps } in &blocks {
-                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
-                for bc in 0..blocks_c {
-                    let wpk = &packed[bc * p.cin * kk * C..][..p.cin * kk * C];
-                    // SAFETY: AVX2 and FMA are present (`level`); every run read is inside
-                    // `src` (checked by `prepare`; a tap reads `8 PV` values from its column,
-                    // within the run), every weight inside `wpk` (a whole block).
-                    unsafe {
-                        columns_tile::<C, PV>(
-                            p.g.relu,
-                            src,
-                            offsets,
-                            wpk,
-                            &weights,
-                            taps,
-                            &bias[bc * C..][..C],
-                            &mut tile,
-                        )
-                    };
-                    let count = px.min((yw - z0).div_ceil(out_step));
-                    for (c, t) in tile.iter().enumerate().take(p.cout.saturating_sub(bc * C).min(C)) {
-                        let row = dst.channel(bc * C + c);
-                        if out_step == 1 {
-                            row[*z0..z0 + count].copy_from_slice(&t[..count]);
-                        } else {
-                            for (j, &v) in t[..count].iter().enumerate() {
-                                row[z0 + j * out_step] = v;
-                            }
-                        }
+            // SAFETY: AVX2 and FMA are present (`level`); every run read is inside `src`
+            // (checked by `prepare`; a tap reads `8 PV` values from its column, within the run),
+            // every weight inside `packed` (a whole block).
+            unsafe {
+                columns_tile::<C, PV>(p.g.relu, t.src, t.offsets, t.packed, t.weights, t.taps, t.bias, &mut tile)
+            };
+            let count = px.min((yw - t.z0).div_ceil(t.out_step));
+            for (c, v) in tile.iter().enumerate().take(p.cout.saturating_sub(t.first_channel).min(C)) {
+                let row = dst.channel(t.first_channel + c);
+                if t.out_step == 1 {
+                    row[t.z0..t.z0 + count].copy_from_slice(&v[..count]);
+                } else {
+                    for (j, &v) in v[..count].iter().enumerate() {
+                        row[t.z0 + j * t.out_step] = v;
                     }
                 }
             }
@@ -522,45 +559,25 @@ mod avx2 {
     /// stride (any [`column_blocks`], transposed ones too, but `run` sends those to `columns`).
     fn channels<const V: usize, const P: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
         let yw = p.y[4];
-        let kk = p.taps_per_channel();
-        let (blocks, in_step, out_step) = column_blocks(p, P);
         let lanes = 8 * V;
-        let blocks_c = p.cout.div_ceil(lanes);
-        let (packed, bias) = pack(p, w, b, lanes);
-        p.for_each_row(out, |n, zd, zh, dst| {
-            let mut rows = BlockRows::new();
-            let weights = run_weights(p, zd, zh, lanes);
+        drive(p, x, w, b, out, lanes, P, |t, dst| {
             let mut tile = [[0.0f32; 24]; P];
-            for ColumnBlock { z0, first, run, taps } in &blocks {
-                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
-                for bc in 0..blocks_c {
-                    let used = p.cout.saturating_sub(bc * lanes).min(lanes);
-                    let wpk = &packed[bc * p.cin * kk * lanes..][..p.cin * kk * lanes];
-                    // SAFETY: AVX2 and FMA are present (`level`); every run read is inside
-                    // `src` (checked by `prepare`; a tap's last read is within its run), every weight
-                    // inside `wpk` (a whole block).
-                    unsafe {
-                        channels_tile::<V, P>(
-                            p.g.relu,
-                            src,
-                            offsets,
-                            wpk,
-                            &weights,
-                            taps,
-                            in_step,
-                            &bias[bc * lanes..][..lanes],
-                            &mut tile,
-                        )
-                    };
-                    for (j, t) in tile.iter().enumerate() {
-                        let z = z0 + j * out_step;
-                        if z >= yw {
-                            break;
-                        }
-                        for (c, &v) in t.iter().enumerate().take(used) {
-                            dst.channel(bc * lanes + c)[z] = v;
-                        }
-                    }
+            // SAFETY: AVX2 and FMA are present (`level`); every run read is inside `src`
+            // (checked by `prepare`; a tap's last read is within its run), every weight inside
+            // `packed` (a whole block).
+            unsafe {
+                channels_tile::<V, P>(
+                    p.g.relu, t.src, t.offsets, t.packed, t.weights, t.taps, t.in_step, t.bias, &mut tile,
+                )
+            };
+            let used = p.cout.saturating_sub(t.first_channel).min(lanes);
+            for (j, v) in tile.iter().enumerate() {
+                let z = t.z0 + j * t.out_step;
+                if z >= yw {
+                    break;
+                }
+                for (c, &v) in v.iter().enumerate().take(used) {
+                    dst.channel(t.first_channel + c)[z] = v;
                 }
             }
         });
