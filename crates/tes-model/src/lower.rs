@@ -1,6 +1,8 @@
-//! Lowering ONNX's 5-D convolutions to the `tes` convolution operators (`Conv3d`,
-//! `ConvTranspose3d`, `tes_kernels::conv3d`), done by `tes convert` on every subgraph and on
-//! the fused graph.
+//! Lowering ONNX's convolutions to the `tes` convolution operators (`Conv3d`,
+//! `ConvTranspose3d`, `Conv2d`, `tes_kernels::conv3d`): the 5-D ones by `tes convert` on every
+//! subgraph and on the fused graph; the 4-D ones by the runtime when it loads a graph on tract
+//! (whose own 2D convolutions ran the encoders 2.5x slower than ONNX Runtime; ONNX Runtime's
+//! are faster than the kernel's, so a package keeps them).
 //!
 //! The cost-volume aggregation of the network (Table B1: the 3D convolutions, the hourglasses'
 //! strided and transposed convolutions, the classifiers) is most of a frame, and ONNX Runtime
@@ -85,27 +87,32 @@ fn floats(inits: &HashMap<&str, &pb::TensorProto>, name: &str) -> Option<(Vec<i6
 
 /// The attributes of a convolution node as `tes` attributes, if the kernel computes it.
 fn geometry_attributes(n: &pb::NodeProto, kernel: &[i64], transposed: bool) -> Option<Vec<pb::AttributeProto>> {
+    let spatial = kernel.len();
     let ints = |name: &str, default: Vec<i64>| attr(n, name).map_or(default, |a| a.ints.clone());
     let known = ["group", "dilations", "auto_pad", "kernel_shape", "strides", "pads", "output_padding"];
     if n.attribute.iter().any(|a| !known.contains(&a.name.as_str())) {
         return None; // output_shape, or anything newer: left to the runtime
     }
     if attr(n, "group").is_some_and(|a| a.i != 1)
-        || ints("dilations", vec![1; 3]) != [1, 1, 1]
+        || ints("dilations", vec![1; spatial]) != vec![1; spatial]
         || attr(n, "auto_pad").is_some_and(|a| a.s != b"NOTSET")
         || attr(n, "kernel_shape").is_some_and(|a| a.ints != kernel)
     {
         return None;
     }
-    let strides = ints("strides", vec![1; 3]);
-    let pads = ints("pads", vec![0; 6]);
-    if strides.len() != 3 || strides.iter().any(|&s| s < 1) || pads.len() != 6 || pads.iter().any(|&p| p < 0) {
+    let strides = ints("strides", vec![1; spatial]);
+    let pads = ints("pads", vec![0; 2 * spatial]);
+    if strides.len() != spatial
+        || strides.iter().any(|&s| s < 1)
+        || pads.len() != 2 * spatial
+        || pads.iter().any(|&p| p < 0)
+    {
         return None;
     }
     let mut out = vec![ints_attr("strides", strides.clone()), ints_attr("pads", pads)];
     if transposed {
-        let op = ints("output_padding", vec![0; 3]);
-        if op.len() != 3 || op.iter().zip(&strides).any(|(&o, &s)| o < 0 || o >= s) {
+        let op = ints("output_padding", vec![0; spatial]);
+        if op.len() != spatial || op.iter().zip(&strides).any(|(&o, &s)| o < 0 || o >= s) {
             return None;
         }
         out.push(ints_attr("output_padding", op));
@@ -137,13 +144,19 @@ fn float_tensor(name: String, dims: Vec<i64>, values: &[f32]) -> pb::TensorProto
     }
 }
 
-/// Replaces every 5-D `Conv` / `ConvTranspose` of `model`'s graph that the `tes` kernel
-/// computes (one group, dilation 1, constant float weights) by `tes::Conv3d` /
-/// `tes::ConvTranspose3d`, with its BatchNormalization and ReLU fused as the module comment
-/// says. Initializers no node reads any more are removed (the `Identity` and `Constant` nodes
-/// that forwarded weights stay: the runtimes fold them); the model imports domain `tes` when a
-/// node was lowered.
+/// [`lower_convolutions`] of the 5-D convolutions: what `tes convert` writes into a package.
 pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
+    lower_convolutions(model, &[3])
+}
+
+/// Replaces every `Conv` / `ConvTranspose` of `model`'s graph with a number of spatial axes in
+/// `spatial` (3: 5-D tensors, 2: 4-D ones) that a `tes` operator computes (one group, dilation
+/// 1, constant float weights; `tes::Conv3d`, `tes::ConvTranspose3d`, `tes::Conv2d`,
+/// [`tes_kernels::CONV_OPERATORS`]), with its BatchNormalization and ReLU fused as the module
+/// comment says. Initializers no node reads any more are removed (the `Identity` and
+/// `Constant` nodes that only forwarded weights too); the model imports domain `tes` when a
+/// node was lowered.
+pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowered {
     let mut done = Lowered::default();
     let Some(g) = model.graph.as_mut() else {
         return done;
@@ -171,20 +184,22 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
     {
         let inits = constants(g);
         for (i, n) in g.node.iter().enumerate() {
-            let transposed = match n.op_type.as_str() {
-                "Conv" => false,
-                "ConvTranspose" => true,
-                _ => continue,
-            };
+            if !matches!(n.op_type.as_str(), "Conv" | "ConvTranspose") {
+                continue;
+            }
             if !is_standard_domain(&n.domain) || n.input.len() < 2 || n.output.len() != 1 || removed.contains(&i) {
                 continue;
             }
             let Some((w_dims, mut w)) = floats(&inits, &n.input[1]) else {
                 continue;
             };
-            if w_dims.len() != 5 {
+            // The operator of this op type and rank, if asked for.
+            let Some(op) = tes_kernels::CONV_OPERATORS.iter().find(|op| {
+                op.lowers == n.op_type && op.rank() == w_dims.len() && spatial.contains(&op.spatial)
+            }) else {
                 continue;
-            }
+            };
+            let transposed = op.transposed;
             let Some(mut attrs) = geometry_attributes(n, &w_dims[2..], transposed) else {
                 continue;
             };
@@ -219,7 +234,7 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
                     let (scale, beta, mean, var) = (&p[0], &p[1], &p[2], &p[3]);
                     let a: Vec<f64> = (0..cout).map(|c| scale[c] as f64 / (var[c] as f64 + eps).sqrt()).collect();
                     let per_co = w.len() / w_dims[0] as usize; // values per first-axis index
-                    let taps = (w_dims[2] * w_dims[3] * w_dims[4]) as usize;
+                    let taps = w_dims[2..].iter().product::<i64>() as usize;
                     for (k, v) in w.iter_mut().enumerate() {
                         let co = if transposed { k / taps % cout } else { k / per_co };
                         *v = (*v as f64 * a[co]) as f32;
@@ -247,12 +262,11 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
             let b_name = fresh(&mut used, format!("{}.tes_bias", n.output[0]));
             new_inits.push(float_tensor(w_name.clone(), w_dims.clone(), &w));
             new_inits.push(float_tensor(b_name.clone(), vec![cout as i64], &b));
-            let op = if transposed { "ConvTranspose3d" } else { "Conv3d" };
             replaced.push((
                 i,
                 pb::NodeProto {
                     name: n.name.clone(),
-                    op_type: op.into(),
+                    op_type: op.name.into(),
                     domain: "tes".into(),
                     input: vec![n.input[0].clone(), w_name, b_name],
                     output: vec![out],

@@ -23,10 +23,13 @@ impl TractGraph {
         let ctx = || format!("loading {label}");
         let mut model = model.clone();
         fold_static_ifs(&mut model);
+        // The 2D convolutions (feature extraction, flow head) on the tes kernel: tract's own
+        // took 130 of the MVSEC frame's 260 ms, the kernel 75 (docs/runtime.md).
+        let lowered = tes_model::lower::lower_convolutions(&mut model, &[2]);
         // tract decodes with its own (older) copy of the ONNX schema: hand it the bytes.
         let bytes = tes_model::graph::encode_model(&model);
         let mut onnx = tract_onnx::onnx();
-        if custom_ops {
+        if custom_ops || lowered.convolutions > 0 {
             tes_ops_tract::register(&mut onnx);
         }
         let graph = model.graph.as_ref().ok_or_else(|| RuntimeError::Unsupported(format!("{label} has no graph")))?;

@@ -1,8 +1,10 @@
-//! `tes convert`'s lowering of 5-D convolutions (`tes_model::lower`) against ONNX Runtime's
-//! own Conv, ConvTranspose, BatchNormalization and Relu: a graph with every case the lowering
-//! takes or leaves (BatchNormalization and ReLU fused, a ReLU after a graph output left alone,
-//! stride 2, a transposed convolution with output padding, no bias, a grouped convolution that
-//! stays standard) gives the same outputs before and after, on ONNX Runtime and on tract.
+//! The lowering of convolutions to the `tes` operators (`tes_model::lower`: `tes convert`'s of
+//! 5-D convolutions, the tract loader's of 4-D ones) against ONNX Runtime's own Conv,
+//! ConvTranspose, BatchNormalization and Relu: graphs with every case the lowering takes or
+//! leaves (BatchNormalization and ReLU fused, a ReLU after a graph output left alone, stride 2,
+//! a transposed convolution with output padding, no bias, a grouped or dilated convolution that
+//! stays standard, a rank not asked for) give the same outputs before and after, on ONNX
+//! Runtime and on tract.
 
 #[path = "common/onnx_build.rs"]
 mod onnx_build;
@@ -11,7 +13,7 @@ use ndarray::ArrayD;
 use onnx_build::{bn, bn_params, init, int, ints, lcg, node, value_info};
 use ort::session::Session;
 use ort::value::Tensor;
-use tes_model::lower::{Lowered, lower_conv3d};
+use tes_model::lower::{Lowered, lower_conv3d, lower_convolutions};
 use tes_model::pb;
 
 const X: [i64; 5] = [1, 4, 5, 6, 13];
@@ -63,18 +65,26 @@ fn model() -> pb::ModelProto {
     }
 }
 
-fn input() -> Vec<f32> {
-    lcg(99, X.iter().product::<i64>() as usize, 2.0, 0.0)
+fn input(shape: &[i64]) -> Vec<f32> {
+    lcg(99, shape.iter().product::<i64>() as usize, 2.0, 0.0)
 }
 
-fn run_ort(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
+const OUTPUTS: [&str; 3] = ["z1", "t2", "g1"];
+
+type Outputs = Vec<(Vec<usize>, Vec<f32>)>;
+
+fn run_ort(model: &pb::ModelProto) -> Outputs {
+    run_ort_with(model, &X, &OUTPUTS)
+}
+
+fn run_ort_with(model: &pb::ModelProto, x_shape: &[i64], names: &[&str]) -> Outputs {
     let env = tes_runtime::ort_env::environment(None).expect("ONNX Runtime (set ORT_DYLIB_PATH)");
     let bytes = tes_model::graph::encode_model(model);
     let builder = Session::builder(&env).unwrap();
     let mut session = tes_ops_ort::commit_with_operators(builder, |b| b.commit_from_memory(&bytes)).unwrap();
-    let x = ArrayD::from_shape_vec(X.iter().map(|&d| d as usize).collect::<Vec<_>>(), input()).unwrap();
+    let x = ArrayD::from_shape_vec(x_shape.iter().map(|&d| d as usize).collect::<Vec<_>>(), input(x_shape)).unwrap();
     let outputs = session.run(ort::inputs!["x" => Tensor::from_array(x).unwrap()]).unwrap();
-    ["z1", "t2", "g1"]
+    names
         .iter()
         .map(|o| {
             let (shape, data) = outputs[*o].try_extract_tensor::<f32>().unwrap();
@@ -84,13 +94,19 @@ fn run_ort(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
 }
 
 #[cfg(feature = "tract")]
-fn run_tract(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
+fn run_tract(model: &pb::ModelProto) -> Outputs {
+    run_tract_with(model, &X)
+}
+
+#[cfg(feature = "tract")]
+fn run_tract_with(model: &pb::ModelProto, x_shape: &[i64]) -> Outputs {
     use tract_onnx::prelude::*;
     let mut onnx = tract_onnx::onnx();
     tes_ops_tract::register(&mut onnx);
     let bytes = tes_model::graph::encode_model(model);
     let plan = onnx.model_for_read(&mut &bytes[..]).unwrap().into_optimized().unwrap().into_runnable().unwrap();
-    let x = tract_ndarray::ArrayD::from_shape_vec(X.iter().map(|&d| d as usize).collect::<Vec<_>>(), input()).unwrap();
+    let x = tract_ndarray::ArrayD::from_shape_vec(x_shape.iter().map(|&d| d as usize).collect::<Vec<_>>(), input(x_shape))
+        .unwrap();
     let out = plan.run(tvec!(Tensor::from(x).into())).unwrap();
     out.iter()
         .map(|t| (t.shape().to_vec(), t.to_plain_array_view::<f32>().unwrap().iter().copied().collect()))
@@ -98,7 +114,8 @@ fn run_tract(model: &pb::ModelProto) -> Vec<(Vec<usize>, Vec<f32>)> {
 }
 
 fn assert_same(got: &[(Vec<usize>, Vec<f32>)], want: &[(Vec<usize>, Vec<f32>)], what: &str) {
-    for ((o, (gs, g)), (ws, w)) in ["z1", "t2", "g1"].iter().zip(got).zip(want) {
+    assert_eq!(got.len(), want.len(), "{what}: outputs");
+    for ((o, (gs, g)), (ws, w)) in (0..).zip(got).zip(want) {
         assert_eq!(gs, ws, "{what}: {o} shape");
         let scale = w.iter().fold(1f32, |m, v| m.max(v.abs()));
         let err = g.iter().zip(w).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
@@ -169,4 +186,60 @@ fn a_convolution_the_kernel_does_not_take_is_left_alone() {
     assert_eq!(g.node.iter().filter(|n| n.op_type == "Conv").count(), 3);
     assert_eq!(run_ort(&m).len(), run_ort(&before).len());
     assert_same(&run_ort(&m), &run_ort(&before), "ONNX Runtime, partly lowered");
+}
+
+/// The encoders' 2D convolutions as the tract loader lowers them (`lower_convolutions(.., &[2])`):
+/// 3x3 with BatchNormalization and ReLU, stride 2 without bias, 1x1; a dilated one and a 5-D one
+/// (a rank not asked for) stay ONNX's. And `tes convert`'s pass leaves 4-D convolutions alone.
+#[test]
+fn two_d_convolutions_lower_to_conv2d() {
+    const X2: [i64; 4] = [1, 5, 13, 37];
+    let mut inits = vec![
+        init("w1", &[6, 5, 3, 3], lcg(1, 6 * 5 * 9, 0.4, 0.0)),
+        init("b1", &[6], lcg(2, 6, 1.0, 0.0)),
+        init("w2", &[7, 6, 3, 3], lcg(3, 7 * 6 * 9, 0.4, 0.0)),
+        init("w3", &[4, 7, 1, 1], lcg(4, 4 * 7, 0.4, 0.0)),
+        init("b3", &[4], lcg(5, 4, 1.0, 0.0)),
+        init("wd", &[3, 6, 3, 3], lcg(6, 3 * 6 * 9, 0.4, 0.0)),
+        // int64 [1, 1, 6, 13, 37]: the 6-channel map as a 5-D volume of one channel.
+        pb::TensorProto { name: "shape5".into(), dims: vec![5], data_type: 7, int64_data: vec![1, 1, 6, 13, 37], ..Default::default() },
+        init("w5", &[2, 1, 3, 3, 3], lcg(7, 2 * 27, 0.4, 0.0)),
+    ];
+    inits.extend(bn_params("bn1", 6, 10));
+    let nodes = vec![
+        node("Conv", &["x", "w1", "b1"], "y1", vec![ints("pads", &[1; 4]), ints("kernel_shape", &[3, 3])]),
+        bn("bn1", "y1", "y2"),
+        node("Relu", &["y2"], "y3", vec![]),
+        node("Conv", &["y3", "w2"], "s1", vec![ints("pads", &[1; 4]), ints("strides", &[2, 2])]),
+        node("Conv", &["s1", "w3", "b3"], "p1", vec![]),
+        node("Conv", &["y3", "wd"], "d1", vec![ints("pads", &[2; 4]), ints("dilations", &[2, 2])]),
+        node("Reshape", &["y3", "shape5"], "v1", vec![]),
+        node("Conv", &["v1", "w5"], "c1", vec![ints("pads", &[1; 6])]),
+    ];
+    let original = pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
+        graph: Some(pb::GraphProto {
+            name: "conv2d_cases".into(),
+            node: nodes,
+            initializer: inits,
+            input: vec![value_info("x", Some(&X2))],
+            output: ["p1", "d1", "c1"].iter().map(|o| value_info(o, None)).collect(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let mut convert = original.clone();
+    assert_eq!(lower_conv3d(&mut convert), Lowered { convolutions: 1, batch_norms: 0, relus: 0 });
+    let mut lowered = original.clone();
+    assert_eq!(lower_convolutions(&mut lowered, &[2]), Lowered { convolutions: 3, batch_norms: 1, relus: 1 });
+    let ops: Vec<&str> = lowered.graph.as_ref().unwrap().node.iter().map(|n| n.op_type.as_str()).collect();
+    assert_eq!(ops, ["Conv2d", "Conv2d", "Conv2d", "Conv", "Reshape", "Conv"]);
+
+    let names = ["p1", "d1", "c1"];
+    let reference = run_ort_with(&original, &X2, &names);
+    assert_eq!(reference[0].0, [1, 4, 7, 19]);
+    assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, 2D lowered");
+    #[cfg(feature = "tract")]
+    assert_same(&run_tract_with(&lowered, &X2), &reference, "tract, 2D lowered");
 }

@@ -634,14 +634,16 @@ mod avx2 {
     }
 }
 
-/// The convolution operators of domain `tes`: ONNX's 5-D `Conv` and `ConvTranspose` (one
-/// group, dilation 1), with a following BatchNormalization folded into the weights and a
-/// following ReLU fused, as `tes convert` lowers them (`tes_model::lower`). Not paper operators
-/// and not cut points: they run inside the subgraphs, on [`conv3d`].
+/// The convolution operators of domain `tes`: ONNX's 5-D `Conv` and `ConvTranspose` and its
+/// 4-D `Conv` (one group, dilation 1), with a following BatchNormalization folded into the
+/// weights and a following ReLU fused, as `tes_model::lower` lowers them. Not paper operators
+/// and not cut points: they run inside the subgraphs, on [`conv3d`] (a 2D convolution is one
+/// with a depth of 1).
 ///
 /// Inputs `x [N, C_in, D, H, W]`, `w` (`[C_out, C_in, kD, kH, kW]`, transposed `[C_in, C_out,
-/// ...]`), `b [C_out]`; attributes `strides` (3 ints), `pads` (6: begin D H W, end D H W, as
-/// ONNX), `output_padding` (3, `ConvTranspose3d` only, default zeros), `relu` (int, 0 or 1).
+/// ...]`), `b [C_out]` (`Conv2d`: no `D` axes); attributes `strides` (one int per spatial axis),
+/// `pads` (begin of each axis, then end of each, as ONNX), `output_padding` (`ConvTranspose3d`
+/// only, default zeros), `relu` (int, 0 or 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ConvOperator {
     /// The ONNX op type.
@@ -649,15 +651,18 @@ pub struct ConvOperator {
     /// What ONNX op it lowers.
     pub lowers: &'static str,
     pub transposed: bool,
+    /// Spatial axes: 3 (5-D tensors) or 2 (4-D tensors).
+    pub spatial: usize,
 }
 
 /// The version of domain `tes` that defines them.
 pub const CONV_SINCE_VERSION: i64 = 1;
 
-/// `Conv3d` and `ConvTranspose3d`.
-pub const CONV_OPERATORS: [ConvOperator; 2] = [
-    ConvOperator { name: "Conv3d", lowers: "Conv", transposed: false },
-    ConvOperator { name: "ConvTranspose3d", lowers: "ConvTranspose", transposed: true },
+/// `Conv3d`, `ConvTranspose3d` and `Conv2d`.
+pub const CONV_OPERATORS: [ConvOperator; 3] = [
+    ConvOperator { name: "Conv3d", lowers: "Conv", transposed: false, spatial: 3 },
+    ConvOperator { name: "ConvTranspose3d", lowers: "ConvTranspose", transposed: true, spatial: 3 },
+    ConvOperator { name: "Conv2d", lowers: "Conv", transposed: false, spatial: 2 },
 ];
 
 /// The entry of the convolution operator `name`, if it is one.
@@ -668,6 +673,20 @@ pub fn conv_operator(name: &str) -> Option<&'static ConvOperator> {
 impl ConvOperator {
     /// Input names, in order.
     pub const INPUTS: [&'static str; 3] = ["x", "w", "b"];
+
+    /// The rank of `x`, `w` and the output.
+    pub fn rank(&self) -> usize {
+        self.spatial + 2
+    }
+
+    /// A shape of this operator's rank as the kernel's 5-D one (`Conv2d`: a depth of 1).
+    fn lift<T: Copy>(&self, shape: &[T], one: T) -> [T; 5] {
+        if self.spatial == 2 {
+            [shape[0], shape[1], one, shape[2], shape[3]]
+        } else {
+            [0, 1, 2, 3, 4].map(|i| shape[i])
+        }
+    }
 
     /// The geometry from the node's attributes as read by an adapter (`None`: absent).
     pub fn geometry(
@@ -695,14 +714,19 @@ impl ConvOperator {
             }
             Ok(v.into_iter().map(|x| x as usize).collect::<Vec<usize>>())
         };
-        let strides = ints("strides", strides, 3, None)?;
-        let pads = ints("pads", pads, 6, None)?;
+        let n = self.spatial;
+        let strides = ints("strides", strides, n, None)?;
+        let pads = ints("pads", pads, 2 * n, None)?;
         let output_padding = if self.transposed {
-            ints("output_padding", output_padding, 3, Some(0))?
+            ints("output_padding", output_padding, n, Some(0))?
         } else if output_padding.is_some() {
-            return Err(KernelError::Attribute { op: name, name: "output_padding", message: "Conv3d has none".into() });
+            return Err(KernelError::Attribute {
+                op: name,
+                name: "output_padding",
+                message: format!("{name} has none"),
+            });
         } else {
-            vec![0; 3]
+            vec![0; n]
         };
         let relu = match relu.unwrap_or(0) {
             0 => false,
@@ -715,12 +739,13 @@ impl ConvOperator {
                 });
             }
         };
-        let three = |v: &[usize]| [v[0], v[1], v[2]];
+        // A 2D convolution's depth axis: size 1, kernel 1, stride 1, no padding.
+        let three = |v: &[usize], depth: usize| if n == 2 { [depth, v[0], v[1]] } else { [v[0], v[1], v[2]] };
         Ok(Conv3dGeometry {
-            strides: three(&strides),
-            pads_begin: three(&pads[..3]),
-            pads_end: three(&pads[3..]),
-            output_padding: three(&output_padding),
+            strides: three(&strides, 1),
+            pads_begin: three(&pads[..n], 0),
+            pads_end: three(&pads[n..], 0),
+            output_padding: three(&output_padding, 0),
             transposed: self.transposed,
             relu,
         })
@@ -732,7 +757,7 @@ impl ConvOperator {
         if shapes.len() != 3 {
             return Err(KernelError::Arity { op: self.name, expected: 3, got: shapes.len() });
         }
-        for (i, (&s, rank)) in shapes.iter().zip([5, 5, 1]).enumerate() {
+        for (i, (&s, rank)) in shapes.iter().zip([self.rank(), self.rank(), 1]).enumerate() {
             if s.len() != rank {
                 return Err(KernelError::Rank {
                     op: self.name,
@@ -742,11 +767,11 @@ impl ConvOperator {
                 });
             }
         }
-        let (x, w, b) = (shapes[0], shapes[1], shapes[2]);
+        let (x, w, b) = (self.lift(shapes[0], 1), self.lift(shapes[1], 1), shapes[2]);
         if w.iter().any(|&d| d < 0) {
-            return Err(KernelError::UnknownDim { op: self.name, input: "w", got: w.to_vec() });
+            return Err(KernelError::UnknownDim { op: self.name, input: "w", got: shapes[1].to_vec() });
         }
-        let ws = [w[0], w[1], w[2], w[3], w[4]].map(|d| d as usize);
+        let ws = w.map(|d| d as usize);
         let (cin, cout) = g.channels(ws);
         if x[1] >= 0 && x[1] as usize != cin {
             return Err(geometry_error(format!("input has {} channels, the weights {ws:?} take {cin}", x[1])));
@@ -760,7 +785,7 @@ impl ConvOperator {
             });
         }
         let mut out = vec![x[0], cout as i64];
-        for a in 0..3 {
+        for a in 3 - self.spatial..3 {
             let n = x[2 + a];
             out.push(if n < 0 { -1 } else { g.axis_output(a, n as usize, ws[2 + a])? as i64 });
         }
@@ -775,10 +800,13 @@ impl ConvOperator {
                 return Err(KernelError::UnknownDim { op: self.name, input: Self::INPUTS[i], got: s.to_vec() });
             }
         }
-        let five = |s: &[i64]| [s[0], s[1], s[2], s[3], s[4]].map(|d| d as usize);
-        let output_shape = five(&out);
-        element_count(&output_shape)?;
-        Ok(ConvCall { geometry: *g, x_shape: five(shapes[0]), w_shape: five(shapes[1]), output_shape })
+        let five = |s: &[i64]| self.lift(s, 1).map(|d| d as usize);
+        let mut shape = [0; 5];
+        for (d, &o) in shape.iter_mut().zip(&out) {
+            *d = o as usize;
+        }
+        element_count(&shape[..out.len()])?;
+        Ok(ConvCall { geometry: *g, x_shape: five(shapes[0]), w_shape: five(shapes[1]), shape, rank: out.len() })
     }
 }
 
@@ -788,11 +816,17 @@ pub struct ConvCall {
     geometry: Conv3dGeometry,
     x_shape: [usize; 5],
     w_shape: [usize; 5],
-    /// The output's shape.
-    pub output_shape: [usize; 5],
+    /// The output's shape in its first `rank` entries.
+    shape: [usize; 5],
+    rank: usize,
 }
 
 impl ConvCall {
+    /// The output's shape (the operator's rank).
+    pub fn output_shape(&self) -> &[usize] {
+        &self.shape[..self.rank]
+    }
+
     /// Runs [`conv3d`] into `out` (of [`output_shape`](Self::output_shape)).
     pub fn run(&self, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) -> Result<(), KernelError> {
         conv3d(x, self.x_shape, w, self.w_shape, b, &self.geometry, out)
@@ -964,7 +998,7 @@ mod tests {
 
     #[test]
     fn attributes_give_the_geometry_and_the_output_shape() {
-        let [conv, transposed] = CONV_OPERATORS;
+        let [conv, transposed, _] = CONV_OPERATORS;
         let g = conv.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), None, Some(1)).unwrap();
         assert_eq!(g, Conv3dGeometry { relu: true, ..geometry(3, 2, false, true) });
         // The MVSEC hourglass: 12 x 66 x 87 -> 4 x 22 x 29 and back.
@@ -997,6 +1031,51 @@ mod tests {
             Err(KernelError::Geometry { .. })
         ));
         assert_eq!(conv_operator("ConvTranspose3d"), Some(&transposed));
+    }
+
+    /// `Conv2d` through the operator (attributes, shapes, call) against the 5-D definition with
+    /// a depth of 1: the encoders' geometries (3x3 stride 1 and 2, 1x1) on every path.
+    #[test]
+    fn conv2d_is_a_conv3d_of_depth_one() {
+        let op = conv_operator("Conv2d").unwrap();
+        for (cin, cout, k, s, p, relu) in
+            [(12usize, 12usize, 3usize, 1usize, 1usize, true), (3, 12, 3, 2, 1, false), (36, 12, 1, 1, 0, true), (20, 7, 3, 2, 1, true)]
+        {
+            let (h, w) = (13, 37);
+            let g = op.geometry(Some(vec![s as i64; 2]), Some(vec![p as i64; 4]), None, Some(relu as i64)).unwrap();
+            let xs = [1, cin, h, w];
+            let ws = [cout, cin, k, k];
+            let call = op.check(&g, &[&xs.map(|d| d as i64), &ws.map(|d| d as i64), &[cout as i64]]).unwrap();
+            let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+            assert_eq!(call.output_shape(), [1, cout, oh, ow]);
+            let x = lcg(1, xs.iter().product());
+            let wt = lcg(2, ws.iter().product());
+            let b = lcg(3, cout);
+            let mut g5 = geometry(s, p, false, relu);
+            (g5.strides[0], g5.pads_begin[0], g5.pads_end[0]) = (1, 0, 0);
+            assert_eq!(g, g5);
+            let want = reference(&x, [1, cin, 1, h, w], &wt, [cout, cin, 1, k, k], &b, &g5);
+            // The dispatched call (this CPU's path), then the portable path of the same plan.
+            let mut y = vec![f32::NAN; want.len()];
+            call.run(&x, &wt, &b, &mut y).unwrap();
+            let mut y_portable = vec![f32::NAN; want.len()];
+            let plan = Plan::new(&g5, [1, cin, 1, h, w], [cout, cin, 1, k, k], [1, cout, 1, oh, ow]);
+            portable(&plan, &x, &wt, &b, &mut y_portable);
+            for y in [y, y_portable] {
+                let err = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+                assert!(err < 1e-5, "{cin}->{cout} k{k} s{s}: max error {err}");
+            }
+        }
+        assert!(matches!(
+            op.geometry(Some(vec![1; 3]), Some(vec![0; 4]), None, None),
+            Err(KernelError::Attribute { .. })
+        ));
+        assert!(matches!(
+            op.geometry(Some(vec![1; 2]), Some(vec![0; 6]), None, None),
+            Err(KernelError::Attribute { .. })
+        ));
+        let g = op.geometry(Some(vec![1; 2]), Some(vec![0; 4]), None, None).unwrap();
+        assert!(matches!(op.infer(&g, &[&[1, 2, 3, 4, 5], &[1, 2, 1, 1], &[1]]), Err(KernelError::Rank { .. })));
     }
 
     #[test]

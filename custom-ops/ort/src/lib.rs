@@ -192,7 +192,7 @@ impl Operator for TesConvOperator {
             let shapes: Vec<&[i64]> = t.iter().map(|(s, _)| &***s).collect();
             let call = op.check(&geometry, &shapes).map_err(kernel_error)?;
             let mut out = ctx
-                .output(0, call.output_shape.map(|d| d as i64).to_vec())?
+                .output(0, call.output_shape().iter().map(|&d| d as i64).collect::<Vec<i64>>())?
                 .ok_or_else(|| ort::Error::new(format!("{}: output 0 is missing", op.name)))?;
             let (_, out) = out.try_extract_tensor_mut::<f32>()?;
             call.run(t[0].1, t[1].1, t[2].1, out).map_err(kernel_error)

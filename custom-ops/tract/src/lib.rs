@@ -215,7 +215,7 @@ fn build_conv(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn In
     Ok((expand(TesConvOp { op, geometry }), vec![]))
 }
 
-/// A `tes` convolution (`Conv3d`, `ConvTranspose3d`) with its geometry; the same value is the
+/// A `tes` convolution (`Conv3d`, `ConvTranspose3d`, `Conv2d`) with its geometry; the same value is the
 /// inference expansion and the typed op.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct TesConvOp {
@@ -243,12 +243,13 @@ impl Expansion for TesConvOp {
     ) -> InferenceResult {
         check_input_arity(inputs, 3)?;
         check_output_arity(outputs, 1)?;
-        for (input, rank) in inputs.iter().zip([5, 5, 1]) {
+        let rank = self.op.rank() as i64;
+        for (input, rank) in inputs.iter().zip([rank, rank, 1]) {
             s.equals(&input.datum_type, f32::datum_type())?;
             s.equals(&input.rank, rank)?;
         }
         s.equals(&outputs[0].datum_type, f32::datum_type())?;
-        s.equals(&outputs[0].rank, 5)?;
+        s.equals(&outputs[0].rank, rank)?;
         s.equals(&outputs[0].shape[0], &inputs[0].shape[0])?;
         s.given_2(&inputs[0].shape, &inputs[1].shape, move |s, x, w| {
             let dims = |sh: &[TDim]| sh.iter().map(|d| d.to_i64().unwrap_or(-1)).collect::<Vec<i64>>();
@@ -300,7 +301,7 @@ impl EvalOp for TesConvOp {
         let shapes: TVec<Vec<i64>> = inputs.iter().map(|t| to_i64(t.shape())).collect();
         let shapes: TVec<&[i64]> = shapes.iter().map(|s| &**s).collect();
         let call = op.check(&self.geometry, &shapes)?;
-        let mut out = Tensor::zero::<f32>(&call.output_shape)?;
+        let mut out = Tensor::zero::<f32>(call.output_shape())?;
         call.run(slices[0], slices[1], slices[2], out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
         Ok(tvec!(out.into_tvalue()))
     }
