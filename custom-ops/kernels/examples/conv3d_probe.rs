@@ -9,7 +9,7 @@ use std::time::Instant;
 use tes_kernels::{Conv3dGeometry, conv3d};
 
 fn main() {
-    rayon::ThreadPoolBuilder::new().num_threads(2).build_global().unwrap();
+    rayon::ThreadPoolBuilder::new().num_threads(std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2)).build_global().unwrap();
     for (name, xs, ws, s, p, t) in [
         ("12->12", [1usize, 12, 12, 66, 87], [12usize, 12, 3, 3, 3], 1usize, 1usize, false),
         ("24->12", [1, 24, 12, 66, 87], [12, 24, 3, 3, 3], 1, 1, false),

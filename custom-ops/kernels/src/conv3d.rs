@@ -363,6 +363,37 @@ mod avx2 {
         }
     }
 
+    /// Where the input rows of output row `(n, zd, zh)` start in `x`, in [`BlockRows`]' order
+    /// (`[c_in][tap_d][tap_h]`).
+    fn row_starts(p: &Plan<'_>, (n, zd, zh): (usize, usize, usize)) -> Vec<usize> {
+        let [_, _, xd, xh, xw] = p.x;
+        let (td, th) = (&p.taps_d[zd], &p.taps_h[zh]);
+        (0..p.cin)
+            .flat_map(|ci| td.iter().flat_map(move |&(_, id)| th.iter().map(move |&(_, ih)| (ci, id, ih))))
+            .map(|(ci, id, ih)| (((n * p.cin + ci) * xd + id) * xh + ih) * xw)
+            .collect()
+    }
+
+    /// For a block whose run leaves the input row (an edge block), per tap and per vector of
+    /// 8 columns, the lanes that read a column inside the row (-1) and those that read the
+    /// zero padding (0); empty for a block inside the row, whose loads need no mask.
+    fn edge_masks(p: &Plan<'_>, block: &ColumnBlock, vectors: usize) -> Vec<[i32; 8]> {
+        let xw = p.x[4] as isize;
+        if block.first >= 0 && block.first + block.run as isize <= xw {
+            return Vec::new();
+        }
+        let mut masks = Vec::with_capacity(block.taps.len() * vectors);
+        for &(_, col) in &block.taps {
+            for v in 0..vectors {
+                masks.push(std::array::from_fn(|l| {
+                    let c = block.first + (col + 8 * v + l) as isize;
+                    if (0..xw).contains(&c) { -1 } else { 0 }
+                }));
+            }
+        }
+        masks
+    }
+
     /// Offset of each (D, H) tap's weights in a channel's `kD kH kW` taps.
     fn weight_taps(p: &Plan<'_>, zd: usize, zh: usize) -> Vec<usize> {
         let (kh, kw) = (p.k[1], p.k[2]);
@@ -424,6 +455,14 @@ mod avx2 {
     struct Tile<'a> {
         src: &'a [f32],
         offsets: &'a [usize],
+        /// Added to every offset: the block's first input column where the runs are the
+        /// input's own rows (`masked` driving), else 0.
+        shift: isize,
+        /// Edge blocks of `masked` driving: per tap and vector of the block, which lanes read
+        /// a column inside the input row (the rest read as zeros); empty elsewhere.
+        masks: &'a [[i32; 8]],
+        /// Bit `tap PV + vector` set where that mask is not all lanes.
+        partial: u64,
         packed: &'a [f32],
         weights: &'a [usize],
         taps: &'a [(usize, usize)],
@@ -436,8 +475,10 @@ mod avx2 {
 
     /// The loop both tilings share: weights packed in blocks of `lanes` output channels, every
     /// output row (in parallel) cut into [`column_blocks`] of `per_block` columns, each block's
-    /// runs prepared once and handed, with each channel block's weights, to `tile`, which
-    /// computes and stores them.
+    /// runs found once and handed, with each channel block's weights, to `tile`, which
+    /// computes and stores them. `masked` (tiles that load whole vectors of columns): every
+    /// block reads the input's rows in place, an edge block through lane masks
+    /// ([`edge_masks`]); else an edge block's runs are copied, zero-padded ([`BlockRows`]).
     #[allow(clippy::too_many_arguments)]
     fn drive(
         p: &Plan<'_>,
@@ -447,21 +488,38 @@ mod avx2 {
         out: &mut [f32],
         lanes: usize,
         per_block: usize,
+        masked: bool,
         tile: impl Fn(&Tile<'_>, &mut OutputRow) + Sync,
     ) {
         let kk = p.taps_per_channel();
         let (blocks, in_step, out_step) = column_blocks(p, per_block);
+        let masks: Vec<Vec<[i32; 8]>> =
+            blocks.iter().map(|b| if masked { edge_masks(p, b, per_block.div_ceil(8)) } else { Vec::new() }).collect();
+        let partial: Vec<u64> = masks
+            .iter()
+            .map(|m| m.iter().enumerate().filter(|(_, m)| **m != [-1; 8]).fold(0, |bits, (i, _)| bits | 1 << i))
+            .collect();
+        assert!(masks.iter().all(|m| m.len() <= 64), "conv3d: more than 64 vector taps in a block");
         let (packed, bias) = pack(p, w, b, lanes);
         let block_len = p.cin * kk * lanes;
         p.for_each_row(out, |n, zd, zh, dst| {
             let mut rows = BlockRows::new();
             let weights = run_weights(p, zd, zh, lanes);
-            for ColumnBlock { z0, first, run, taps } in &blocks {
-                let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+            let row_starts = if masked { row_starts(p, (n, zd, zh)) } else { Vec::new() };
+            for ((ColumnBlock { z0, first, run, taps }, masks), &partial) in blocks.iter().zip(&masks).zip(&partial) {
+                let (src, offsets, shift) = if masked {
+                    (x, &row_starts[..], *first)
+                } else {
+                    let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+                    (src, offsets, 0)
+                };
                 for bc in 0..p.cout.div_ceil(lanes) {
                     let t = Tile {
                         src,
                         offsets,
+                        shift,
+                        masks,
+                        partial,
                         packed: &packed[bc * block_len..][..block_len],
                         weights: &weights,
                         taps,
@@ -485,13 +543,26 @@ mod avx2 {
     fn columns<const C: usize, const PV: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
         let yw = p.y[4];
         let px = PV * 8;
-        drive(p, x, w, b, out, C, px, |t, dst| {
+        // An edge block's zero-padded copy is shared by its channel blocks: with one or two
+        // (MVSEC's 12 output channels) the copy costs more than masked loads from the input
+        // rows (the transposed convolutions 20-30 % faster), with more (DSEC's 32-64) it is
+        // cheaper: its compact runs stay in L1 across the channel blocks, the input rows do
+        // not (10-15 % faster than masked; `conv3d_probe`).
+        let masked = p.cout.div_ceil(C) <= 2;
+        drive(p, x, w, b, out, C, px, masked, |t, dst| {
             let mut tile = [[0.0f32; 32]; C];
-            // SAFETY: AVX2 and FMA are present (`level`); every run read is inside `src`
-            // (checked by `prepare`; a tap reads `8 PV` values from its column, within the run),
-            // every weight inside `packed` (a whole block).
+            // SAFETY: AVX2 and FMA are present (`level`). Masked driving: the runs are rows of
+            // `x` (offsets from `row_starts`), an interior block's run `shift .. shift + run`
+            // lies inside its row (`edge_masks` gave no masks) and an edge block loads only
+            // the lanes inside the row. Else the runs were checked inside `src` by `prepare`.
+            // A tap reads `8 PV` values of its run from its column; every weight is inside
+            // `packed` (a whole block).
             unsafe {
-                columns_tile::<C, PV>(p.g.relu, t.src, t.offsets, t.packed, t.weights, t.taps, t.bias, &mut tile)
+                if t.masks.is_empty() {
+                    columns_tile::<C, PV, false>(p.g.relu, t, &mut tile)
+                } else {
+                    columns_tile::<C, PV, true>(p.g.relu, t, &mut tile)
+                }
             };
             let count = px.min((yw - t.z0).div_ceil(t.out_step));
             for (c, v) in tile.iter().enumerate().take(p.cout.saturating_sub(t.first_channel).min(C)) {
@@ -507,30 +578,38 @@ mod avx2 {
         });
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// `MASKED`: an edge block, whose loads keep only the lanes of `t.masks` (the others,
+    /// outside the input row, are never read and count as zeros).
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn columns_tile<const C: usize, const PV: usize>(
+    unsafe fn columns_tile<const C: usize, const PV: usize, const MASKED: bool>(
         relu: bool,
-        src: &[f32],
-        offsets: &[usize],
-        packed: &[f32],
-        weights: &[usize],
-        taps_w: &[(usize, usize)],
-        bias: &[f32],
+        t: &Tile<'_>,
         tile: &mut [[f32; 32]; C],
     ) {
+        let (packed, bias) = (t.packed, t.bias);
         let mut acc = [[_mm256_setzero_ps(); PV]; C];
-        for (&xo, &wo) in offsets.iter().zip(weights) {
-            // SAFETY: the caller checked each run from `xo` inside `src` (`BlockRows::prepare`).
-            let row = unsafe { src.as_ptr().add(xo) };
+        for (&xo, &wo) in t.offsets.iter().zip(t.weights) {
+            // An edge block's run may start before its row (or `x`): only masked lanes are
+            // read there, so the pointer is only computed, never dereferenced, outside.
+            let row = t.src.as_ptr().wrapping_offset(xo as isize + t.shift);
             // SAFETY: each run's `kW C` weights from `wo` are inside the packed block.
             let wrow = unsafe { packed.as_ptr().add(wo) };
-            for &(c, col) in taps_w {
+            for (k, &(c, col)) in t.taps.iter().enumerate() {
                 let mut xv = [_mm256_setzero_ps(); PV];
                 for (v, xv) in xv.iter_mut().enumerate() {
-                    // SAFETY: col + 8 v + 7 is within the run (its length covers each tap's
-                    // column plus 8 PV values).
-                    *xv = unsafe { _mm256_loadu_ps(row.add(col + 8 * v)) };
+                    let at = row.wrapping_add(col + 8 * v);
+                    // Only the vectors that cross the row's edge take the (slower) masked load.
+                    *xv = if MASKED && t.partial >> (k * PV + v) & 1 == 1 {
+                        // SAFETY: the lanes the mask keeps are columns inside the input row.
+                        unsafe {
+                            let mask = _mm256_loadu_si256(t.masks[k * PV + v].as_ptr().cast());
+                            _mm256_maskload_ps(at, mask)
+                        }
+                    } else {
+                        // SAFETY: an interior block's run lies inside the row and col + 8 v + 7
+                        // is within the run (its length covers each tap's column plus 8 PV).
+                        unsafe { _mm256_loadu_ps(at) }
+                    };
                 }
                 for (cc, acc) in acc.iter_mut().enumerate() {
                     // SAFETY: c C + cc < kW C, inside the run's weights.
@@ -560,7 +639,7 @@ mod avx2 {
     fn channels<const V: usize, const P: usize>(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
         let yw = p.y[4];
         let lanes = 8 * V;
-        drive(p, x, w, b, out, lanes, P, |t, dst| {
+        drive(p, x, w, b, out, lanes, P, false, |t, dst| {
             let mut tile = [[0.0f32; 24]; P];
             // SAFETY: AVX2 and FMA are present (`level`); every run read is inside `src`
             // (checked by `prepare`; a tap's last read is within its run), every weight inside
@@ -946,14 +1025,15 @@ mod tests {
 
     #[test]
     fn stride_one_convolutions_match_the_definition() {
-        // Channel counts below, at and above a register block; widths around 8 and 16 lanes.
-        for (cin, cout, w) in [(3, 1, 7), (5, 2, 16), (4, 5, 17), (12, 12, 29), (2, 9, 3)] {
+        // Channel counts below, at and above a register block; widths around 8 and 16 lanes;
+        // up to 12 output channels the edge blocks load masked, above they are copied (13, 24).
+        for (cin, cout, w) in [(3, 1, 7), (5, 2, 16), (4, 5, 17), (12, 12, 29), (2, 9, 3), (3, 13, 29), (2, 24, 7)] {
             check([1, cin, 4, 5, w], [cout, cin, 3, 3, 3], geometry(1, 1, false, false));
         }
         check([2, 3, 3, 4, 9], [4, 3, 1, 3, 2], geometry(1, 0, false, true));
         // Wide rows: blocks that read the input itself between the padded edges, for each
-        // register shape (2, 3, 5 and 12 output channels).
-        for cout in [2, 3, 5, 12] {
+        // register shape and both edge treatments (2, 3, 5, 12 and 18 output channels).
+        for cout in [2, 3, 5, 12, 18] {
             check([1, 3, 3, 3, 75], [cout, 3, 3, 3, 3], geometry(1, 1, false, true));
         }
     }
@@ -1038,9 +1118,12 @@ mod tests {
     #[test]
     fn conv2d_is_a_conv3d_of_depth_one() {
         let op = conv_operator("Conv2d").unwrap();
-        for (cin, cout, k, s, p, relu) in
-            [(12usize, 12usize, 3usize, 1usize, 1usize, true), (3, 12, 3, 2, 1, false), (36, 12, 1, 1, 0, true), (20, 7, 3, 2, 1, true)]
-        {
+        for (cin, cout, k, s, p, relu) in [
+            (12usize, 12usize, 3usize, 1usize, 1usize, true),
+            (3, 12, 3, 2, 1, false),
+            (36, 12, 1, 1, 0, true),
+            (20, 7, 3, 2, 1, true),
+        ] {
             let (h, w) = (13, 37);
             let g = op.geometry(Some(vec![s as i64; 2]), Some(vec![p as i64; 4]), None, Some(relu as i64)).unwrap();
             let xs = [1, cin, h, w];
