@@ -82,23 +82,34 @@ impl TesOp {
 
     fn run(self, inputs: &[&Tensor]) -> TractResult<Tensor> {
         let op = self.0;
-        if inputs.len() != op.arity() {
-            bail!(KernelError::Arity { op: op.name, expected: op.arity(), got: inputs.len() });
-        }
-        let mut slices: TVec<&[f32]> = tvec![];
-        for (i, t) in inputs.iter().enumerate() {
-            if t.datum_type() != f32::datum_type() {
-                bail!(KernelError::DataType { op: op.name, input: self.input_name(i), got: format!("{:?}", t.datum_type()) });
-            }
-            slices.push(t.try_as_plain_ram()?.as_slice::<f32>()?);
-        }
-        let shapes: TVec<Vec<i64>> = inputs.iter().map(|t| to_i64(t.shape())).collect();
+        let names: TVec<&str> = op.inputs.iter().map(|i| i.0).collect();
+        let (slices, shapes) = float_inputs(op.name, &names, inputs)?;
         let shapes: TVec<&[i64]> = shapes.iter().map(|s| &**s).collect();
         let call = op.check(&shapes)?;
         let mut out = Tensor::zero::<f32>(&call.output_shape)?;
         call.run(&slices, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?)?;
         Ok(out)
     }
+}
+
+/// The values and shapes of an operator's inputs, refused unless there is one float32 tensor
+/// per name.
+fn float_inputs<'t>(
+    op: &'static str,
+    names: &[&'static str],
+    inputs: &[&'t Tensor],
+) -> TractResult<(TVec<&'t [f32]>, TVec<Vec<i64>>)> {
+    if inputs.len() != names.len() {
+        bail!(KernelError::Arity { op, expected: names.len(), got: inputs.len() });
+    }
+    let mut slices: TVec<&[f32]> = tvec![];
+    for (t, &input) in inputs.iter().zip(names) {
+        if t.datum_type() != f32::datum_type() {
+            bail!(KernelError::DataType { op, input, got: format!("{:?}", t.datum_type()) });
+        }
+        slices.push(t.try_as_plain_ram()?.as_slice::<f32>()?);
+    }
+    Ok((slices, inputs.iter().map(|t| to_i64(t.shape())).collect()))
 }
 
 /// Inference-time form of a [`TesOp`]: type and shape rules, then wires the typed op.
@@ -284,21 +295,8 @@ impl EvalOp for TesConvOp {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let op = self.op;
-        if inputs.len() != 3 {
-            bail!(KernelError::Arity { op: op.name, expected: 3, got: inputs.len() });
-        }
-        let mut slices: TVec<&[f32]> = tvec![];
-        for (i, t) in inputs.iter().enumerate() {
-            if t.datum_type() != f32::datum_type() {
-                bail!(KernelError::DataType {
-                    op: op.name,
-                    input: ConvOperator::INPUTS[i],
-                    got: format!("{:?}", t.datum_type())
-                });
-            }
-            slices.push(t.try_as_plain_ram()?.as_slice::<f32>()?);
-        }
-        let shapes: TVec<Vec<i64>> = inputs.iter().map(|t| to_i64(t.shape())).collect();
+        let tensors: TVec<&Tensor> = inputs.iter().map(|t| &**t).collect();
+        let (slices, shapes) = float_inputs(op.name, &ConvOperator::INPUTS, &tensors)?;
         let shapes: TVec<&[i64]> = shapes.iter().map(|s| &**s).collect();
         let call = op.check(&self.geometry, &shapes)?;
         let mut out = Tensor::zero::<f32>(call.output_shape())?;
