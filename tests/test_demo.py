@@ -32,10 +32,11 @@ def test_demo_runs_end_to_end(tmp_path):
     mean_err = float(re.search(r"mean disparity error ([\d.]+) px", res.stdout).group(1))
     one_pa = float(re.search(r"1PA ([\d.]+) %", res.stdout).group(1))
     # The shipped model is a small CPU-trained one (models/mvsec-synthetic/README.md); measured
-    # 6.08 px / 21.9 % on this sequence (a `classic`-family scene; the model was fine-tuned on the
-    # `randomized` family), where the untrained network of the golden export gives 14.2 px /
-    # 3.2 %: the bounds catch a broken pipeline or a wrong model, not a change of a few tenths.
-    assert 0 < mean_err < 6.6 and 15.0 < one_pa <= 100
+    # 4.68 px / 27.4 % on this sequence (a `classic`-family scene; the model was fine-tuned on the
+    # `randomized` family; the previous one 6.08 px / 21.9 %), where the untrained network of the
+    # golden export gives 14.2 px / 3.2 %: the bounds catch a broken pipeline or a wrong model,
+    # not a change of a few tenths.
+    assert 0 < mean_err < 5.2 and 22.0 < one_pa <= 100
     assert re.search(r"([\d.]+) FPS model only", res.stdout)
 
 

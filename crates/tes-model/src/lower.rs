@@ -11,8 +11,8 @@
 //! its weights and bias (`W' = W a`, `b' = (b - mean) a + beta`, `a = scale / sqrt(var + eps)`
 //! per output channel, computed in f64), and a ReLU that reads only that fused output. A tensor
 //! that is a graph output is never fused away, so every tensor a package exposes keeps its
-//! meaning. Anything else (groups, dilation, `auto_pad`, `output_shape`, weights that are not
-//! float constants) stays the standard node.
+//! meaning. Anything else (groups, `auto_pad`, `output_shape`, weights that are not float
+//! constants) stays the standard node.
 
 use std::collections::{HashMap, HashSet};
 
@@ -94,13 +94,16 @@ fn geometry_attributes(n: &pb::NodeProto, kernel: &[i64], transposed: bool) -> O
         return None; // output_shape, or anything newer: left to the runtime
     }
     if attr(n, "group").is_some_and(|a| a.i != 1)
-        || ints("dilations", vec![1; spatial]) != vec![1; spatial]
         || attr(n, "auto_pad").is_some_and(|a| a.s != b"NOTSET")
         || attr(n, "kernel_shape").is_some_and(|a| a.ints != kernel)
     {
         return None;
     }
     let strides = ints("strides", vec![1; spatial]);
+    let dilations = ints("dilations", vec![1; spatial]);
+    if dilations.len() != spatial || dilations.iter().any(|&d| d < 1) {
+        return None;
+    }
     let pads = ints("pads", vec![0; 2 * spatial]);
     if strides.len() != spatial
         || strides.iter().any(|&s| s < 1)
@@ -110,6 +113,10 @@ fn geometry_attributes(n: &pb::NodeProto, kernel: &[i64], transposed: bool) -> O
         return None;
     }
     let mut out = vec![ints_attr("strides", strides.clone()), ints_attr("pads", pads)];
+    // Written only where a tap is skipped: the undilated packages stay as they were.
+    if dilations.iter().any(|&d| d != 1) {
+        out.push(ints_attr("dilations", dilations));
+    }
     if transposed {
         let op = ints("output_padding", vec![0; spatial]);
         if op.len() != spatial || op.iter().zip(&strides).any(|(&o, &s)| o < 0 || o >= s) {
@@ -150,8 +157,8 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
 }
 
 /// Replaces every `Conv` / `ConvTranspose` of `model`'s graph with a number of spatial axes in
-/// `spatial` (3: 5-D tensors, 2: 4-D ones) that a `tes` operator computes (one group, dilation
-/// 1, constant float weights; `tes::Conv3d`, `tes::ConvTranspose3d`, `tes::Conv2d`,
+/// `spatial` (3: 5-D tensors, 2: 4-D ones) that a `tes` operator computes (one group,
+/// explicit or no pads, constant float weights; `tes::Conv3d`, `tes::ConvTranspose3d`, `tes::Conv2d`,
 /// [`tes_kernels::CONV_OPERATORS`]), with its BatchNormalization and ReLU fused as the module
 /// comment says. Initializers no node reads any more are removed (the `Identity` and
 /// `Constant` nodes that only forwarded weights too); the model imports domain `tes` when a

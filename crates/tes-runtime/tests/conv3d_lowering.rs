@@ -170,15 +170,16 @@ fn lowering_twice_changes_nothing_more() {
 fn a_convolution_the_kernel_does_not_take_is_left_alone() {
     let mut m = model();
     let g = m.graph.as_mut().unwrap();
-    // Dilation 2 and auto_pad: ONNX Runtime's.
-    g.node[1].attribute.push(ints("dilations", &[2, 2, 2]));
-    g.node[4].attribute.retain(|a| a.name != "pads");
-    g.node[4].attribute.push(pb::AttributeProto {
-        name: "auto_pad".into(),
-        r#type: 3,
-        s: b"SAME_UPPER".to_vec(),
-        ..Default::default()
-    });
+    // auto_pad: ONNX Runtime's.
+    for (i, mode) in [(1, b"SAME_LOWER"), (4, b"SAME_UPPER")] {
+        g.node[i].attribute.retain(|a| a.name != "pads");
+        g.node[i].attribute.push(pb::AttributeProto {
+            name: "auto_pad".into(),
+            r#type: 3,
+            s: mode.to_vec(),
+            ..Default::default()
+        });
+    }
     let before = m.clone();
     let done = lower_conv3d(&mut m);
     assert_eq!(done, Lowered { convolutions: 1, batch_norms: 1, relus: 0 });
@@ -189,8 +190,9 @@ fn a_convolution_the_kernel_does_not_take_is_left_alone() {
 }
 
 /// The encoders' 2D convolutions as the tract loader lowers them (`lower_convolutions(.., &[2])`):
-/// 3x3 with BatchNormalization and ReLU, stride 2 without bias, 1x1; a dilated one and a 5-D one
-/// (a rank not asked for) stay ONNX's. And `tes convert`'s pass leaves 4-D convolutions alone.
+/// 3x3 with BatchNormalization and ReLU, stride 2 without bias, 1x1, dilation 2; a 5-D one (a
+/// rank not asked for, here dilated along H and W) stays ONNX's until `tes convert`'s pass, which
+/// leaves the 4-D ones alone.
 #[test]
 fn two_d_convolutions_lower_to_conv2d() {
     const X2: [i64; 4] = [1, 5, 13, 37];
@@ -214,7 +216,7 @@ fn two_d_convolutions_lower_to_conv2d() {
         node("Conv", &["s1", "w3", "b3"], "p1", vec![]),
         node("Conv", &["y3", "wd"], "d1", vec![ints("pads", &[2; 4]), ints("dilations", &[2, 2])]),
         node("Reshape", &["y3", "shape5"], "v1", vec![]),
-        node("Conv", &["v1", "w5"], "c1", vec![ints("pads", &[1; 6])]),
+        node("Conv", &["v1", "w5"], "c1", vec![ints("pads", &[1, 2, 2, 1, 2, 2]), ints("dilations", &[1, 2, 2])]),
     ];
     let original = pb::ModelProto {
         ir_version: 8,
@@ -232,9 +234,12 @@ fn two_d_convolutions_lower_to_conv2d() {
     let mut convert = original.clone();
     assert_eq!(lower_conv3d(&mut convert), Lowered { convolutions: 1, batch_norms: 0, relus: 0 });
     let mut lowered = original.clone();
-    assert_eq!(lower_convolutions(&mut lowered, &[2]), Lowered { convolutions: 3, batch_norms: 1, relus: 1 });
+    assert_eq!(lower_convolutions(&mut lowered, &[2]), Lowered { convolutions: 4, batch_norms: 1, relus: 1 });
     let ops: Vec<&str> = lowered.graph.as_ref().unwrap().node.iter().map(|n| n.op_type.as_str()).collect();
-    assert_eq!(ops, ["Conv2d", "Conv2d", "Conv2d", "Conv", "Reshape", "Conv"]);
+    assert_eq!(ops, ["Conv2d", "Conv2d", "Conv2d", "Conv2d", "Reshape", "Conv"]);
+    let dilated = &lowered.graph.as_ref().unwrap().node[3];
+    assert!(dilated.attribute.iter().any(|a| a.name == "dilations" && a.ints == [2, 2]));
+    assert!(!lowered.graph.as_ref().unwrap().node[0].attribute.iter().any(|a| a.name == "dilations"));
 
     let names = ["p1", "d1", "c1"];
     let reference = run_ort_with(&original, &X2, &names);
@@ -242,4 +247,7 @@ fn two_d_convolutions_lower_to_conv2d() {
     assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, 2D lowered");
     #[cfg(feature = "tract")]
     assert_same(&run_tract_with(&lowered, &X2), &reference, "tract, 2D lowered");
+    // Both ranks: the dilated 5-D convolution on the kernel too.
+    assert_eq!(lower_conv3d(&mut lowered).convolutions, 1);
+    assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, 2D and 3D lowered");
 }

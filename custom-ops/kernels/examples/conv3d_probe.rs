@@ -22,6 +22,7 @@ fn main() {
             pads_begin: [p; 3],
             pads_end: [p; 3],
             output_padding: [0; 3],
+            dilations: [1; 3],
             transposed: t,
             relu: true,
         };

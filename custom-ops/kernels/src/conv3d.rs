@@ -3,7 +3,7 @@ use crate::parallel::for_each_task;
 use crate::{DisjointOut, KernelError, check_len, element_count};
 
 /// The geometry of a 3D convolution: what ONNX `Conv` / `ConvTranspose` say in their
-/// attributes (one group, dilation 1), plus the activation fused after the bias.
+/// attributes (one group), plus the activation fused after the bias.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Conv3dGeometry {
     /// Strides along D, H, W.
@@ -14,6 +14,8 @@ pub struct Conv3dGeometry {
     pub pads_end: [usize; 3],
     /// Transposed convolutions only: extra output cells after D, H, W (ONNX `output_padding`).
     pub output_padding: [usize; 3],
+    /// The spacing of the kernel's taps along D, H, W (ONNX `dilations`; 1: adjacent).
+    pub dilations: [usize; 3],
     /// A transposed convolution (weights `[C_in, C_out, kD, kH, kW]`) instead of a convolution
     /// (weights `[C_out, C_in, kD, kH, kW]`).
     pub transposed: bool,
@@ -50,11 +52,15 @@ impl Conv3dGeometry {
 
     /// The output size along spatial axis `a` (0: D) of an input size `n` and kernel size `k`.
     fn axis_output(&self, a: usize, n: usize, k: usize) -> Result<usize, KernelError> {
-        let s = self.strides[a];
+        let (s, d) = (self.strides[a], self.dilations[a]);
         let (pb, pe, op) = (self.pads_begin[a], self.pads_end[a], self.output_padding[a]);
-        if s == 0 || k == 0 {
-            return Err(geometry_error(format!("axis {a}: stride {s} and kernel size {k} must be positive")));
+        if s == 0 || k == 0 || d == 0 {
+            return Err(geometry_error(format!(
+                "axis {a}: stride {s}, dilation {d} and kernel size {k} must be positive"
+            )));
         }
+        // The input cells one output cell spans.
+        let k = (k - 1) * d + 1;
         let size = if self.transposed {
             if op >= s {
                 return Err(geometry_error(format!("axis {a}: output padding {op} must be below the stride {s}")));
@@ -74,18 +80,18 @@ impl Conv3dGeometry {
     /// The `(kernel index, input index)` pairs that output index `o` of axis `a` reads (taps
     /// falling in the zero padding left out).
     fn taps(&self, a: usize, o: usize, k: usize, n: usize) -> Vec<(usize, usize)> {
-        let (s, p) = (self.strides[a] as isize, self.pads_begin[a] as isize);
+        let (s, p, d) = (self.strides[a] as isize, self.pads_begin[a] as isize, self.dilations[a] as isize);
         (0..k)
             .filter_map(|kk| {
                 let i = if self.transposed {
-                    // y[o] gathers x[i] w[kk] for o = i s - p + kk.
-                    let t = o as isize + p - kk as isize;
+                    // y[o] gathers x[i] w[kk] for o = i s - p + kk d.
+                    let t = o as isize + p - kk as isize * d;
                     if t.rem_euclid(s) != 0 {
                         return None;
                     }
                     t.div_euclid(s)
                 } else {
-                    o as isize * s - p + kk as isize
+                    o as isize * s - p + kk as isize * d
                 };
                 (0..n as isize).contains(&i).then_some((kk, i as usize))
             })
@@ -97,11 +103,12 @@ impl Conv3dGeometry {
 /// convolutions of the aggregation blocks and the classifiers, the hourglasses' strided
 /// convolutions and their transposed convolutions), with the bias and optionally ReLU:
 ///
-/// `out[n,o,z] = act(b[o] + sum_{c,k} W[o,c,k] x[n,c,z s - p + k])` for a convolution,
-/// `out[n,o,z] = act(b[o] + sum_{c,k : z = i s - p + k} W[c,o,k] x[n,c,i])` for a transposed one,
+/// `out[n,o,z] = act(b[o] + sum_{c,k} W[o,c,k] x[n,c,z s - p + k d])` for a convolution,
+/// `out[n,o,z] = act(b[o] + sum_{c,k : z = i s - p + k d} W[c,o,k] x[n,c,i])` for a transposed
+/// one,
 ///
-/// with `z`, `i`, `k`, `s`, `p` triples over D, H, W and zeros outside the input: ONNX `Conv`
-/// and `ConvTranspose` with one group and dilation 1. The network's BatchNormalization is
+/// with `z`, `i`, `k`, `s`, `p`, `d` (dilation) triples over D, H, W and zeros outside the
+/// input: ONNX `Conv` and `ConvTranspose` with one group. The network's BatchNormalization is
 /// folded into `W` and `b` by `tes convert` (an affine map per output channel).
 ///
 /// Why a kernel of its own: these convolutions have 1 to 36 channels, where ONNX Runtime's
@@ -414,7 +421,7 @@ mod avx2 {
     /// every `s`-th input column for a convolution, every `s`-th column (one phase `z mod s`)
     /// reading consecutive input columns for a transposed one.
     fn column_blocks(p: &Plan<'_>, per_block: usize) -> (Vec<ColumnBlock>, usize, usize) {
-        let (s, pad) = (p.g.strides[2], p.g.pads_begin[2] as isize);
+        let (s, pad, dil) = (p.g.strides[2], p.g.pads_begin[2] as isize, p.g.dilations[2] as isize);
         let (in_step, out_step) = if p.g.transposed { (1, s) } else { (s, 1) };
         let mut blocks = Vec::new();
         for phase in 0..out_step {
@@ -424,10 +431,10 @@ mod avx2 {
                 let taps: Vec<(usize, isize)> = (0..p.k[2])
                     .filter_map(|kw| {
                         if p.g.transposed {
-                            let t = z as isize + pad - kw as isize;
+                            let t = z as isize + pad - kw as isize * dil;
                             (t.rem_euclid(s as isize) == 0).then(|| (kw, t.div_euclid(s as isize)))
                         } else {
-                            Some((kw, (z * s) as isize - pad + kw as isize))
+                            Some((kw, (z * s) as isize - pad + kw as isize * dil))
                         }
                     })
                     .collect();
@@ -714,7 +721,7 @@ mod avx2 {
 }
 
 /// The convolution operators of domain `tes`: ONNX's 5-D `Conv` and `ConvTranspose` and its
-/// 4-D `Conv` (one group, dilation 1), with a following BatchNormalization folded into the
+/// 4-D `Conv` (one group), with a following BatchNormalization folded into the
 /// weights and a following ReLU fused, as `tes_model::lower` lowers them. Not paper operators
 /// and not cut points: they run inside the subgraphs, on [`conv3d`] (a 2D convolution is one
 /// with a depth of 1).
@@ -722,7 +729,7 @@ mod avx2 {
 /// Inputs `x [N, C_in, D, H, W]`, `w` (`[C_out, C_in, kD, kH, kW]`, transposed `[C_in, C_out,
 /// ...]`), `b [C_out]` (`Conv2d`: no `D` axes); attributes `strides` (one int per spatial axis),
 /// `pads` (begin of each axis, then end of each, as ONNX), `output_padding` (`ConvTranspose3d`
-/// only, default zeros), `relu` (int, 0 or 1).
+/// only, default zeros), `dilations` (one per axis, default ones), `relu` (int, 0 or 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ConvOperator {
     /// The ONNX op type.
@@ -773,6 +780,7 @@ impl ConvOperator {
         strides: Option<Vec<i64>>,
         pads: Option<Vec<i64>>,
         output_padding: Option<Vec<i64>>,
+        dilations: Option<Vec<i64>>,
         relu: Option<i64>,
     ) -> Result<Conv3dGeometry, KernelError> {
         let name = self.name;
@@ -796,6 +804,10 @@ impl ConvOperator {
         let n = self.spatial;
         let strides = ints("strides", strides, n, None)?;
         let pads = ints("pads", pads, 2 * n, None)?;
+        let dilations = ints("dilations", dilations, n, Some(1))?;
+        if dilations.contains(&0) {
+            return Err(KernelError::Attribute { op: name, name: "dilations", message: "must be positive".into() });
+        }
         let output_padding = if self.transposed {
             ints("output_padding", output_padding, n, Some(0))?
         } else if output_padding.is_some() {
@@ -825,6 +837,7 @@ impl ConvOperator {
             pads_begin: three(&pads[..n], 0),
             pads_end: three(&pads[n..], 0),
             output_padding: three(&output_padding, 0),
+            dilations: three(&dilations, 1),
             transposed: self.transposed,
             relu,
         })
@@ -952,7 +965,8 @@ mod tests {
                                         let ii = [i / (xs[3] * xs[4]), i / xs[4] % xs[3], i % xs[4]];
                                         let o: Vec<isize> = (0..3)
                                             .map(|a| {
-                                                (ii[a] * g.strides[a] + kern[a]) as isize - g.pads_begin[a] as isize
+                                                (ii[a] * g.strides[a] + kern[a] * g.dilations[a]) as isize
+                                                    - g.pads_begin[a] as isize
                                             })
                                             .collect();
                                         if (0..3).all(|a| (0..ys[2 + a] as isize).contains(&o[a])) {
@@ -966,7 +980,8 @@ mod tests {
                                         let oo = [o / (ys[3] * ys[4]), o / ys[4] % ys[3], o % ys[4]];
                                         let i: Vec<isize> = (0..3)
                                             .map(|a| {
-                                                (oo[a] * g.strides[a] + kern[a]) as isize - g.pads_begin[a] as isize
+                                                (oo[a] * g.strides[a] + kern[a] * g.dilations[a]) as isize
+                                                    - g.pads_begin[a] as isize
                                             })
                                             .collect();
                                         if (0..3).all(|a| (0..xs[2 + a] as isize).contains(&i[a])) {
@@ -997,6 +1012,7 @@ mod tests {
             pads_begin: [p; 3],
             pads_end: [p; 3],
             output_padding: [0; 3],
+            dilations: [1; 3],
             transposed,
             relu,
         }
@@ -1054,6 +1070,23 @@ mod tests {
         let mut g = geometry(2, 1, true, false);
         g.output_padding = [1, 0, 1];
         check([1, 3, 3, 4, 6], [3, 17, 3, 3, 3], g);
+        let mut g = geometry(2, 2, true, false);
+        g.dilations = [2, 1, 3];
+        check([1, 3, 3, 4, 9], [3, 5, 3, 3, 3], g);
+    }
+
+    /// Dilated convolutions (the MVSEC encoders' last stage: 3 x 3, dilation 2, pads 2) on
+    /// both tilings, both edge treatments, and a different dilation per axis.
+    #[test]
+    fn dilated_convolutions_match_the_definition() {
+        for (cout, w, s) in [(5, 29, 1), (18, 29, 1), (12, 40, 2)] {
+            let mut g = geometry(s, 2, false, true);
+            g.dilations = [1, 2, 2];
+            check([1, 4, 1, 9, w], [cout, 4, 1, 3, 3], g);
+        }
+        let mut g = geometry(1, 3, false, false);
+        g.dilations = [3, 1, 2];
+        check([1, 2, 7, 6, 20], [4, 2, 3, 3, 3], g);
     }
 
     #[test]
@@ -1079,22 +1112,24 @@ mod tests {
     #[test]
     fn attributes_give_the_geometry_and_the_output_shape() {
         let [conv, transposed, _] = CONV_OPERATORS;
-        let g = conv.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), None, Some(1)).unwrap();
+        let g = conv.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), None, None, Some(1)).unwrap();
         assert_eq!(g, Conv3dGeometry { relu: true, ..geometry(3, 2, false, true) });
         // The MVSEC hourglass: 12 x 66 x 87 -> 4 x 22 x 29 and back.
         assert_eq!(conv.infer(&g, &[&[1, 12, 12, 66, 87], &[24, 12, 7, 7, 7], &[24]]).unwrap(), [1, 24, 4, 22, 29]);
         assert_eq!(conv.infer(&g, &[&[-1, 12, 12, -1, 87], &[24, 12, 7, 7, 7], &[-1]]).unwrap(), [-1, 24, 4, -1, 29]);
-        let t = transposed.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), Some(vec![0, 1, 0]), None).unwrap();
+        let t = transposed.geometry(Some(vec![3, 3, 3]), Some(vec![2; 6]), Some(vec![0, 1, 0]), None, None).unwrap();
         assert_eq!(
             transposed.infer(&t, &[&[1, 24, 4, 22, 29], &[24, 12, 7, 7, 7], &[12]]).unwrap(),
             [1, 12, 12, 67, 87]
         );
         for bad in [
-            conv.geometry(Some(vec![1, 1]), Some(vec![0; 6]), None, None),
-            conv.geometry(Some(vec![1; 3]), None, None, None),
-            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), Some(vec![0; 3]), None),
-            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), None, Some(2)),
-            conv.geometry(Some(vec![1; 3]), Some(vec![-1; 6]), None, None),
+            conv.geometry(Some(vec![1, 1]), Some(vec![0; 6]), None, None, None),
+            conv.geometry(Some(vec![1; 3]), None, None, None, None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), Some(vec![0; 3]), None, None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), None, None, Some(2)),
+            conv.geometry(Some(vec![1; 3]), Some(vec![-1; 6]), None, None, None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), None, Some(vec![0, 1, 1]), None),
+            conv.geometry(Some(vec![1; 3]), Some(vec![0; 6]), None, Some(vec![2, 2]), None),
         ] {
             assert!(matches!(bad, Err(KernelError::Attribute { .. })), "{bad:?}");
         }
@@ -1125,7 +1160,8 @@ mod tests {
             (20, 7, 3, 2, 1, true),
         ] {
             let (h, w) = (13, 37);
-            let g = op.geometry(Some(vec![s as i64; 2]), Some(vec![p as i64; 4]), None, Some(relu as i64)).unwrap();
+            let g =
+                op.geometry(Some(vec![s as i64; 2]), Some(vec![p as i64; 4]), None, None, Some(relu as i64)).unwrap();
             let xs = [1, cin, h, w];
             let ws = [cout, cin, k, k];
             let call = op.check(&g, &[&xs.map(|d| d as i64), &ws.map(|d| d as i64), &[cout as i64]]).unwrap();
@@ -1150,14 +1186,16 @@ mod tests {
             }
         }
         assert!(matches!(
-            op.geometry(Some(vec![1; 3]), Some(vec![0; 4]), None, None),
+            op.geometry(Some(vec![1; 3]), Some(vec![0; 4]), None, None, None),
             Err(KernelError::Attribute { .. })
         ));
         assert!(matches!(
-            op.geometry(Some(vec![1; 2]), Some(vec![0; 6]), None, None),
+            op.geometry(Some(vec![1; 2]), Some(vec![0; 6]), None, None, None),
             Err(KernelError::Attribute { .. })
         ));
-        let g = op.geometry(Some(vec![1; 2]), Some(vec![0; 4]), None, None).unwrap();
+        let d = op.geometry(Some(vec![1; 2]), Some(vec![2; 4]), None, Some(vec![2, 3]), None).unwrap();
+        assert_eq!((d.dilations, d.pads_begin), ([1, 2, 3], [0, 2, 2]));
+        let g = op.geometry(Some(vec![1; 2]), Some(vec![0; 4]), None, None, None).unwrap();
         assert!(matches!(op.infer(&g, &[&[1, 2, 3, 4, 5], &[1, 2, 1, 1], &[1]]), Err(KernelError::Rank { .. })));
     }
 

@@ -182,7 +182,7 @@ impl Operator for TesConvOperator {
     fn create_kernel<'attr>(&self, ctx: &KernelContext<'attr>) -> ort::Result<Self::Kernel<'attr>> {
         let op = self.0;
         let geometry = op
-            .geometry(ctx.get("strides"), ctx.get("pads"), ctx.get("output_padding"), ctx.get("relu"))
+            .geometry(ctx.get("strides"), ctx.get("pads"), ctx.get("output_padding"), ctx.get("dilations"), ctx.get("relu"))
             .map_err(kernel_error)?;
         Ok(Box::new(move |ctx: &ComputeContext| {
             let values = (0..3)
@@ -206,6 +206,7 @@ impl Operator for TesConvOperator {
                 ctx.attr("strides").ok(),
                 ctx.attr("pads").ok(),
                 ctx.attr("output_padding").ok(),
+                ctx.attr("dilations").ok(),
                 ctx.attr("relu").ok(),
             )
             .map_err(kernel_error)?;

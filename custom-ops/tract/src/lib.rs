@@ -221,6 +221,7 @@ fn build_conv(ctx: &ParsingContext, node: &NodeProto) -> TractResult<(Box<dyn In
         node.get_attr_opt_vec::<i64>("strides")?,
         node.get_attr_opt_vec::<i64>("pads")?,
         node.get_attr_opt_vec::<i64>("output_padding")?,
+        node.get_attr_opt_vec::<i64>("dilations")?,
         node.get_attr_opt::<i64>("relu")?,
     )?;
     Ok((expand(TesConvOp { op, geometry }), vec![]))
