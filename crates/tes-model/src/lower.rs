@@ -197,13 +197,15 @@ pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowe
             if !is_standard_domain(&n.domain) || n.input.len() < 2 || n.output.len() != 1 || removed.contains(&i) {
                 continue;
             }
-            let Some((w_dims, mut w)) = floats(&inits, &n.input[1]) else {
+            // The operator of this op type and the weights' rank, if asked for (before the
+            // weights are decoded: the tract loader sees every 5-D one again).
+            let rank = inits.get(n.input[1].as_str()).map(|t| t.dims.len());
+            let Some(op) = tes_kernels::CONV_OPERATORS.iter().find(|op| {
+                op.lowers == n.op_type && Some(op.rank()) == rank && spatial.contains(&op.spatial)
+            }) else {
                 continue;
             };
-            // The operator of this op type and rank, if asked for.
-            let Some(op) = tes_kernels::CONV_OPERATORS.iter().find(|op| {
-                op.lowers == n.op_type && op.rank() == w_dims.len() && spatial.contains(&op.spatial)
-            }) else {
+            let Some((w_dims, mut w)) = floats(&inits, &n.input[1]) else {
                 continue;
             };
             let transposed = op.transposed;

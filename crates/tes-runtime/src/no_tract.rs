@@ -9,7 +9,7 @@ use tes_model::pb;
 pub(crate) enum TractGraph {}
 
 impl TractGraph {
-    pub fn new(_model: &pb::ModelProto, _custom_ops: bool, _label: String) -> Result<Self> {
+    pub fn new(_model: &pb::ModelProto, _label: String) -> Result<Self> {
         Err(RuntimeError::BackendNotBuilt { backend: "tract" })
     }
 

@@ -97,7 +97,7 @@ impl Plan {
                     bytes,
                     file.to_string(),
                 )?),
-                None => Graph::Tract(TractGraph::new(&proto, tes_ops, file.to_string())?),
+                None => Graph::Tract(TractGraph::new(&proto, file.to_string())?),
             })
         };
         let mut plan = Vec::new();

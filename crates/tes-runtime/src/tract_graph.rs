@@ -19,17 +19,19 @@ pub(crate) struct TractGraph {
 }
 
 impl TractGraph {
-    pub fn new(model: &pb::ModelProto, custom_ops: bool, label: String) -> Result<Self> {
+    /// The `tes` operators are registered for a graph that imports domain `tes` once its 2D
+    /// convolutions are lowered (below), the one rule for every graph.
+    pub fn new(model: &pb::ModelProto, label: String) -> Result<Self> {
         let ctx = || format!("loading {label}");
         let mut model = model.clone();
         fold_static_ifs(&mut model);
         // The 2D convolutions (feature extraction, flow head) on the tes kernel: tract's own
         // took 130 of the MVSEC frame's 260 ms, the kernel 75 (docs/runtime.md).
-        let lowered = tes_model::lower::lower_convolutions(&mut model, &[2]);
+        tes_model::lower::lower_convolutions(&mut model, &[2]);
         // tract decodes with its own (older) copy of the ONNX schema: hand it the bytes.
         let bytes = tes_model::graph::encode_model(&model);
         let mut onnx = tract_onnx::onnx();
-        if custom_ops || lowered.convolutions > 0 {
+        if model.opset_import.iter().any(|o| o.domain == "tes") {
             tes_ops_tract::register(&mut onnx);
         }
         let graph = model.graph.as_ref().ok_or_else(|| RuntimeError::Unsupported(format!("{label} has no graph")))?;

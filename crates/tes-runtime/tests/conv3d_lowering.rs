@@ -50,15 +50,26 @@ fn model() -> pb::ModelProto {
         // Two groups: not the kernel's, stays ONNX's.
         node("Conv", &["y3", "wg"], "g1", vec![ints("pads", &pads), int("group", 2)]),
     ];
+    graph_model("conv3d_cases", nodes, inits, &X, &OUTPUTS)
+}
+
+/// An opset-17 model of `nodes` with input `x` of `x_shape` and the named outputs.
+fn graph_model(
+    name: &str,
+    nodes: Vec<pb::NodeProto>,
+    inits: Vec<pb::TensorProto>,
+    x_shape: &[i64],
+    outputs: &[&str],
+) -> pb::ModelProto {
     pb::ModelProto {
         ir_version: 8,
         opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
         graph: Some(pb::GraphProto {
-            name: "conv3d_cases".into(),
+            name: name.into(),
             node: nodes,
             initializer: inits,
-            input: vec![value_info("x", Some(&X))],
-            output: ["z1", "t2", "g1"].iter().map(|o| value_info(o, None)).collect(),
+            input: vec![value_info("x", Some(x_shape))],
+            output: outputs.iter().map(|o| value_info(o, None)).collect(),
             ..Default::default()
         }),
         ..Default::default()
@@ -218,19 +229,8 @@ fn two_d_convolutions_lower_to_conv2d() {
         node("Reshape", &["y3", "shape5"], "v1", vec![]),
         node("Conv", &["v1", "w5"], "c1", vec![ints("pads", &[1, 2, 2, 1, 2, 2]), ints("dilations", &[1, 2, 2])]),
     ];
-    let original = pb::ModelProto {
-        ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
-        graph: Some(pb::GraphProto {
-            name: "conv2d_cases".into(),
-            node: nodes,
-            initializer: inits,
-            input: vec![value_info("x", Some(&X2))],
-            output: ["p1", "d1", "c1"].iter().map(|o| value_info(o, None)).collect(),
-            ..Default::default()
-        }),
-        ..Default::default()
-    };
+    let names = ["p1", "d1", "c1"];
+    let original = graph_model("conv2d_cases", nodes, inits, &X2, &names);
     let mut convert = original.clone();
     assert_eq!(lower_conv3d(&mut convert), Lowered { convolutions: 1, batch_norms: 0, relus: 0 });
     let mut lowered = original.clone();
@@ -241,7 +241,6 @@ fn two_d_convolutions_lower_to_conv2d() {
     assert!(dilated.attribute.iter().any(|a| a.name == "dilations" && a.ints == [2, 2]));
     assert!(!lowered.graph.as_ref().unwrap().node[0].attribute.iter().any(|a| a.name == "dilations"));
 
-    let names = ["p1", "d1", "c1"];
     let reference = run_ort_with(&original, &X2, &names);
     assert_eq!(reference[0].0, [1, 4, 7, 19]);
     assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, 2D lowered");

@@ -92,13 +92,12 @@ impl TesOp {
     }
 }
 
+/// An operator's inputs as the kernels take them: values and shapes.
+type FloatInputs<'t> = (TVec<&'t [f32]>, TVec<Vec<i64>>);
+
 /// The values and shapes of an operator's inputs, refused unless there is one float32 tensor
 /// per name.
-fn float_inputs<'t>(
-    op: &'static str,
-    names: &[&'static str],
-    inputs: &[&'t Tensor],
-) -> TractResult<(TVec<&'t [f32]>, TVec<Vec<i64>>)> {
+fn float_inputs<'t>(op: &'static str, names: &[&'static str], inputs: &[&'t Tensor]) -> TractResult<FloatInputs<'t>> {
     if inputs.len() != names.len() {
         bail!(KernelError::Arity { op, expected: names.len(), got: inputs.len() });
     }
