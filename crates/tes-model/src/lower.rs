@@ -208,6 +208,11 @@ pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowe
             let Some((w_dims, mut w)) = floats(&inits, &n.input[1]) else {
                 continue;
             };
+            // A zero dimension leaves nothing to compute, and folding a BatchNormalization in
+            // would divide by it: such a node stays as the graph has it.
+            if w.is_empty() {
+                continue;
+            }
             let transposed = op.transposed;
             let Some(mut attrs) = geometry_attributes(n, &w_dims[2..], transposed) else {
                 continue;

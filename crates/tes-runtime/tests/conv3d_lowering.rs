@@ -168,6 +168,19 @@ fn lowering_keeps_the_function_and_fuses_what_it_may() {
     assert_same(&run_tract(&lowered), &reference, "tract, lowered");
 }
 
+/// A convolution whose weight has a zero dimension (a degenerate graph from a user) is left as it
+/// is, its BatchNormalization too: folding one into it divided by the zero and panicked.
+#[test]
+fn empty_weights_are_left_alone() {
+    let mut inits = vec![init("w0", &[0, 4, 3, 3, 3], vec![])];
+    inits.extend(bn_params("bn0", 0, 30));
+    let nodes = vec![node("Conv", &["x", "w0"], "y1", vec![ints("pads", &[1; 6])]), bn("bn0", "y1", "y2")];
+    let mut m = graph_model("empty_weight", nodes, inits, &X, &["y2"]);
+    let before = m.clone();
+    assert_eq!(lower_conv3d(&mut m), Lowered::default());
+    assert_eq!(m, before);
+}
+
 #[test]
 fn lowering_twice_changes_nothing_more() {
     let mut m = model();
