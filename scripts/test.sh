@@ -8,15 +8,19 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$ROOT/scripts/setup.sh"
 set -euo pipefail
 cd "$ROOT"
+echo "== setup: $SECONDS s"
 
 failed=()
 suite() {
     local name="$1"
     shift
     echo "== $name"
+    local start=$SECONDS
     if ! "$@"; then
         failed+=("$name")
     fi
+    # Each suite's time, so that a CI run slower than the last says which part grew.
+    echo "== $name: $((SECONDS - start)) s"
 }
 # --no-fail-fast: every test binary runs, and cargo lists each one that failed.
 suite "cargo test (workspace)" cargo test --workspace --quiet --no-fail-fast
@@ -31,7 +35,7 @@ suite "demo (scripts/demo.sh)" bash -c 'out="$(mktemp -d)/demo" && bash scripts/
     target/demo/tes inspect models/mvsec-synthetic/model.onnx | grep -q "subgraph_04" &&
     { target/demo/tes convert models/mvsec-synthetic/model.onnx --out "$out" 2>&1 | grep -q "already exists"; }'
 suite "cargo test (custom-ops/pylib)" cargo test --quiet --no-fail-fast --manifest-path custom-ops/pylib/Cargo.toml
-suite "pytest" python -m pytest -q tests
+suite "pytest" python -m pytest -q --durations=15 tests
 
 if [ ${#failed[@]} -gt 0 ]; then
     echo "== FAILED: ${#failed[@]} suite(s):"

@@ -54,6 +54,25 @@ def test_training_layouts_cover_disparity_range_and_kinds():
     assert (near < SMALL.max_disp).mean() > 0.8  # the rest are redrawn by families.simulate
 
 
+def test_training_depths_follow_their_distribution():
+    """d_near: U(6, 24) or U(24, 44) px at max_disp 48; the back plane far (logU(0.2, 1), p 0.2),
+    near (U(0.4, 0.75) d_near, p 0.35) or a few px (U(1, 0.4 d_near)): the near case is what gives
+    the training data its large disparities."""
+    cfg = synth.SynthConfig()
+    assert cfg.max_disp == 48
+    draws = np.array([randomized.draw_depths(cfg, np.random.default_rng(i)) for i in range(2000)])
+    near, far = draws[:, 0], draws[:, 1]
+    assert near.min() >= 6 and near.max() <= 44 and 0.45 < np.mean(near < 24) < 0.55
+    ratio = far / near
+    far_bg = far < 1.0
+    near_plane = ratio >= 0.4
+    # Three exclusive cases with their probabilities (2000 draws: +-0.03 is over 3 sigma).
+    assert abs(far_bg.mean() - 0.2) < 0.03 and far.min() >= 0.2
+    assert abs(near_plane.mean() - 0.35) < 0.035 and ratio.max() <= 0.75
+    middle = ~far_bg & ~near_plane
+    assert np.all((far[middle] >= 1.0) & (far[middle] <= 0.4 * near[middle]))
+
+
 def test_sphere_depth_matches_closed_form():
     """A sphere of radius r at depth Z straight ahead: the centre ray hits at Z - r, and every hit
     lies on the sphere; the grid renderer agrees with the per-ray caster."""

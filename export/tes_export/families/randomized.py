@@ -20,6 +20,12 @@ LAYOUT_WEIGHTS = (0.45, 0.2, 0.2, 0.15)
 # Nearest disparity of a sequence, as a share of max_disp: half small (a 72x96 view of an MVSEC-like
 # scene has disparities of a few pixels), half up to the network's range.
 NEAR_SHARE = ((6 / 48, 24 / 48), (24 / 48, 44 / 48))
+# Back plane disparity: far (p FAR_BACKGROUND_P), near (p NEAR_BACK_PLANE_P: a share of d_near),
+# else a few pixels up to 0.4 d_near. Without the near case two thirds of the training pixels were
+# under 8 px, and the model learnt to underestimate large disparities (docs/training.md).
+FAR_BACKGROUND_P = 0.2
+NEAR_BACK_PLANE_P = 0.35
+NEAR_BACK_PLANE_SHARE = (0.4, 0.75)
 
 
 def loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -176,16 +182,27 @@ def random_layout(cfg: SynthConfig, cam: StereoCamera, traj: Trajectory, rng: np
     return Scene(tuple(prims), np.stack(textures))
 
 
+def draw_depths(cfg: SynthConfig, rng: np.random.Generator) -> tuple[float, float]:
+    """A sequence's nearest disparity ``d_near`` and back plane disparity ``d_far`` (px)."""
+    lo, hi = NEAR_SHARE[int(rng.integers(2))]
+    d_near = rng.uniform(lo, hi) * cfg.max_disp
+    depth = rng.random()
+    if depth < FAR_BACKGROUND_P:  # far background (almost no disparity)
+        d_far = loguniform(rng, 0.2, 1.0)
+    elif depth < FAR_BACKGROUND_P + NEAR_BACK_PLANE_P:
+        # Near back plane: a wall, a room or a corridor close to the camera fills the view with large
+        # disparities, which a scene dominated by its back plane at a few pixels never shows.
+        d_far = rng.uniform(*NEAR_BACK_PLANE_SHARE) * d_near
+    else:
+        d_far = rng.uniform(1.0, max(1.5, 0.4 * d_near))
+    return d_near, d_far
+
+
 def build(base: SynthConfig, rng: np.random.Generator):
     """One training sequence's (config, scene, trajectory)."""
     cfg = draw_config(base, rng)
     cam = synth.make_camera(cfg)
-    lo, hi = NEAR_SHARE[int(rng.integers(2))]
-    d_near = rng.uniform(lo, hi) * cfg.max_disp
-    if rng.random() < 0.2:  # far background (almost no disparity)
-        d_far = loguniform(rng, 0.2, 1.0)
-    else:
-        d_far = rng.uniform(1.0, max(1.5, 0.4 * d_near))
+    d_near, d_far = draw_depths(cfg, rng)
     # Image motion is f v / Z = v d / b: motion in baselines keeps it independent of the focal length.
     scale_m = 3.0 * cfg.baseline_m
     traj = random_motion(cfg, rng, scale_m)
