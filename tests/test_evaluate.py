@@ -36,6 +36,23 @@ def test_score_by_hand():
     assert evaluate.median_disparity(frames, 48) == pytest.approx(3.0)
 
 
+def test_binned_score_by_hand():
+    gt = np.array([[2.0, 3.0, 9.0], [47.0, 0.0, 60.0]])  # 0: no GT; 60: beyond max_disp
+    pred = np.array([[3.0, 1.0, 5.0], [40.0, 7.0, 7.0]])
+    b = evaluate.BinnedScore((0, 4, 8, 48))
+    b.add(pred, gt, evaluate.valid_pixels(gt, 48))
+    rows = b.as_list()
+    assert [r["gt_px"] for r in rows] == [[0, 4], [8, 48]]  # the empty 4-8 bin is left out
+    assert [r["pixels"] for r in rows] == [2, 2]
+    assert rows[0]["mean_disp_error_px"] == pytest.approx(1.5) and rows[0]["bias_px"] == pytest.approx(-0.5)
+    assert rows[1]["mean_disp_error_px"] == pytest.approx(5.5) and rows[1]["bias_px"] == pytest.approx(-5.5)
+    assert rows[1]["share_percent"] == pytest.approx(50.0)
+    c = evaluate.BinnedScore((0, 4, 8, 48))
+    c.merge(b)
+    c.merge(b)
+    assert [r["pixels"] for r in c.as_list()] == [4, 4] and c.as_list()[1]["bias_px"] == pytest.approx(-5.5)
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("heldout")
@@ -88,6 +105,12 @@ def test_evaluate_cli_matches_independent_computation(tiny, tmp_path, capsys):
     med = np.median(valid)
     assert res["constant (oracle)"]["mean_disp_error_px"] == pytest.approx(np.abs(valid - med).mean(), rel=1e-6)
     assert res["full"]["pixels"] == valid.size
+    # The breakdown covers the full row's pixels, and its pixel-weighted mean is the full row's.
+    bins = json.loads(out.read_text())["full_by_disparity"]["heldout-walls"]
+    assert sum(b["pixels"] for b in bins) == valid.size
+    weighted = sum(b["pixels"] * b["mean_disp_error_px"] for b in bins) / valid.size
+    assert weighted == pytest.approx(full.mean(), rel=1e-5)
+    assert "by ground-truth disparity" in table
 
 
 def test_training_median_reads_ground_truth(tiny):

@@ -76,6 +76,45 @@ class Score:
                 "one_pa_percent": 100.0 * self.within_1px / self.pixels, "pixels": self.pixels}
 
 
+# Ground-truth disparity bins (px) of the error breakdown: where the error is, and its sign.
+DISPARITY_BINS = (0, 4, 8, 12, 16, 24, 32, 48)
+
+
+class BinnedScore:
+    """Per ground-truth disparity bin: pixels, sum of |error| and of the signed error (pred - gt).
+
+    A model that has learnt a prior of small disparities shows it here as a negative bias that
+    grows with the disparity, which the mean over all pixels hides."""
+
+    def __init__(self, edges=DISPARITY_BINS) -> None:
+        self.edges = np.asarray(edges, np.float64)
+        n = len(edges) - 1
+        self.pixels, self.abs_sum, self.signed_sum = np.zeros(n, np.int64), np.zeros(n), np.zeros(n)
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> None:
+        g = gt[mask].astype(np.float64)
+        e = pred[mask].astype(np.float64) - g
+        b = np.searchsorted(self.edges, g, side="right") - 1  # bin i holds [edges[i], edges[i+1])
+        keep = (b >= 0) & (b < len(self.pixels))
+        n = len(self.pixels)
+        self.pixels += np.bincount(b[keep], minlength=n)
+        self.abs_sum += np.bincount(b[keep], np.abs(e[keep]), minlength=n)
+        self.signed_sum += np.bincount(b[keep], e[keep], minlength=n)
+
+    def merge(self, other: "BinnedScore") -> None:
+        self.pixels += other.pixels
+        self.abs_sum += other.abs_sum
+        self.signed_sum += other.signed_sum
+
+    def as_list(self) -> list[dict]:
+        total = max(int(self.pixels.sum()), 1)
+        return [{"gt_px": [float(self.edges[i]), float(self.edges[i + 1])], "pixels": int(self.pixels[i]),
+                 "share_percent": 100.0 * self.pixels[i] / total,
+                 "mean_disp_error_px": float(self.abs_sum[i] / self.pixels[i]),
+                 "bias_px": float(self.signed_sum[i] / self.pixels[i])}
+                for i in range(len(self.pixels)) if self.pixels[i]]
+
+
 def median_disparity(disparities, max_disp: int) -> float:
     """Median of the valid ground truth of a list of [.., H, W] arrays."""
     vals = np.concatenate([d[valid_pixels(d, max_disp)].ravel() for d in disparities])
@@ -141,6 +180,7 @@ def evaluate(weights: Path, config: str, data: list[Path], constant: float | Non
         raise EvalError(f"no synthetic sequences under {[str(d) for d in data]}")
     nets: dict[tuple[int, int], TESNet] = {}
     results: dict[str, dict[str, Score]] = {}
+    binned: dict[str, BinnedScore] = {}
     per_sequence = []
     for d in dirs:
         try:
@@ -162,9 +202,12 @@ def evaluate(weights: Path, config: str, data: list[Path], constant: float | Non
         masks = [valid_pixels(g, base.max_disp) for g in gts]
         oracle = median_disparity(gts, base.max_disp)
         seq_scores = {r: Score() for r in ROWS}
+        by_disparity = binned.setdefault(family, BinnedScore())
         for row, temporal in (("full", True), ("single-frame", False)):
             for pred, gt, m in zip(predict_sequence(net, seq, temporal), gts, masks):
                 seq_scores[row].add(pred, gt, m)
+                if temporal:
+                    by_disparity.add(pred, gt, m)
         for gt, m in zip(gts, masks):
             seq_scores["constant (oracle)"].add(np.full_like(gt, oracle), gt, m)
             if constant is not None:
@@ -180,6 +223,7 @@ def evaluate(weights: Path, config: str, data: list[Path], constant: float | Non
     families = {fam: {r: s.as_dict() for r, s in rows.items() if s.pixels} for fam, rows in results.items()}
     return {"weights": str(weights), "config": base.name, "train_median_px": constant,
             "families": families, "sequences": per_sequence,
+            "full_by_disparity": {fam: b.as_list() for fam, b in binned.items()},
             "protocol": "every frame of every sequence, streamed from its first frame; pixels with GT in (0, max_disp)"}
 
 
@@ -190,6 +234,13 @@ def format_table(result: dict) -> str:
             if r in rows:
                 m = rows[r]
                 lines.append(f"| {fam} | {r} | {m['mean_disp_error_px']:.2f} | {m['one_pa_percent']:.1f} |")
+    lines += ["", "full model by ground-truth disparity (bias: mean of prediction - ground truth)", "",
+              "| family | GT (px) | pixels (%) | mean error (px) | bias (px) |", "|---|---|---|---|---|"]
+    for fam, bins in result.get("full_by_disparity", {}).items():
+        for b in bins:
+            lo, hi = b["gt_px"]
+            lines.append(f"| {fam} | {lo:g}-{hi:g} | {b['share_percent']:.1f} | {b['mean_disp_error_px']:.2f} | "
+                         f"{b['bias_px']:+.2f} |")
     return "\n".join(lines)
 
 
