@@ -54,11 +54,12 @@ def test_training_layouts_cover_disparity_range_and_kinds():
     assert (near < SMALL.max_disp).mean() > 0.8  # the rest are redrawn by families.simulate
 
 
-def test_training_depths_follow_their_distribution():
+@pytest.mark.parametrize("near_p", [0.0, 0.35])
+def test_training_depths_follow_their_distribution(near_p):
     """d_near: U(6, 24) or U(24, 44) px at max_disp 48; the back plane far (logU(0.2, 1), p 0.2),
-    near (U(0.4, 0.75) d_near, p 0.35) or a few px (U(1, 0.4 d_near)): the near case is what gives
-    the training data its large disparities."""
-    cfg = synth.SynthConfig()
+    near (U(0.4, 0.75) d_near, p near_back_plane_p) or a few px (U(1, 0.4 d_near)): the near case
+    is what gives the training data large disparities over most of the view."""
+    cfg = synth.SynthConfig(near_back_plane_p=near_p)
     assert cfg.max_disp == 48
     draws = np.array([randomized.draw_depths(cfg, np.random.default_rng(i)) for i in range(2000)])
     near, far = draws[:, 0], draws[:, 1]
@@ -66,11 +67,17 @@ def test_training_depths_follow_their_distribution():
     ratio = far / near
     far_bg = far < 1.0
     near_plane = ratio >= 0.4
-    # Three exclusive cases with their probabilities (2000 draws: +-0.03 is over 3 sigma).
+    # Three exclusive cases with their probabilities (2000 draws: +-0.035 is over 3 sigma).
     assert abs(far_bg.mean() - 0.2) < 0.03 and far.min() >= 0.2
-    assert abs(near_plane.mean() - 0.35) < 0.035 and ratio.max() <= 0.75
+    assert abs(near_plane.mean() - near_p) < 0.035 and ratio.max() <= 0.75
     middle = ~far_bg & ~near_plane
     assert np.all((far[middle] >= 1.0) & (far[middle] <= 0.4 * near[middle]))
+
+
+def test_near_back_plane_share_is_checked():
+    with pytest.raises(synth.SynthConfigError, match="near back plane"):
+        synth.SynthConfig(near_back_plane_p=0.9).validate()
+    synth.SynthConfig(near_back_plane_p=0.8).validate()
 
 
 def test_sphere_depth_matches_closed_form():

@@ -89,6 +89,9 @@ class SynthConfig:
     hot_pixel_rate_hz: float = 20.0  # events per second of each hot pixel
     supersample: int = 1  # rays per pixel side when rendering intensity (anti-aliasing)
     t_offset_us: int = 1_000_000  # DSEC t_offset: the clock value of event time 0
+    # randomized family only: share of sequences whose back plane is near (0.4-0.75 of the nearest
+    # disparity). 0 keeps the draws of the data the shipped model was trained on.
+    near_back_plane_p: float = 0.0
 
     @property
     def focal(self) -> float:
@@ -145,6 +148,9 @@ class SynthConfig:
             raise bad(f"supersample {self.supersample}: expected 1 to 4")
         if self.t_offset_us < 0:
             raise bad("t_offset must be non-negative")
+        if not (0.0 <= self.near_back_plane_p <= 0.8):
+            raise bad(f"near back plane share {self.near_back_plane_p}: expected within [0, 0.8] "
+                      "(the far background takes 0.2)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1066,6 +1072,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hot-pixels", type=float, default=d.hot_pixel_fraction,
                    help="share of hot pixels (default 0)")
     p.add_argument("--hot-pixel-hz", type=float, default=d.hot_pixel_rate_hz, help="hot pixel rate (20)")
+    p.add_argument("--near-back-plane-p", type=float, default=d.near_back_plane_p,
+                   help="randomized family: share of sequences whose back plane is near, 0.4-0.75 of "
+                        "the nearest disparity (default 0, the shipped model's data; at most 0.8)")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -1084,7 +1093,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
                        contrast_sigma=args.contrast_sigma, refractory_us=args.refractory_us,
                        noise_rate_hz=args.noise_hz, supersample=args.supersample,
                        hot_pixel_fraction=args.hot_pixels, hot_pixel_rate_hz=args.hot_pixel_hz,
-                       t_offset_us=args.t_offset_us)
+                       t_offset_us=args.t_offset_us, near_back_plane_p=args.near_back_plane_p)
 
 
 def run(args: argparse.Namespace) -> int:

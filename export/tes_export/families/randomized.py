@@ -20,11 +20,10 @@ LAYOUT_WEIGHTS = (0.45, 0.2, 0.2, 0.15)
 # Nearest disparity of a sequence, as a share of max_disp: half small (a 72x96 view of an MVSEC-like
 # scene has disparities of a few pixels), half up to the network's range.
 NEAR_SHARE = ((6 / 48, 24 / 48), (24 / 48, 44 / 48))
-# Back plane disparity: far (p FAR_BACKGROUND_P), near (p NEAR_BACK_PLANE_P: a share of d_near),
-# else a few pixels up to 0.4 d_near. Without the near case two thirds of the training pixels were
-# under 8 px, and the model learnt to underestimate large disparities (docs/training.md).
+# Back plane disparity: far (p FAR_BACKGROUND_P), near (p SynthConfig.near_back_plane_p: a share
+# of d_near), else a few pixels up to 0.4 d_near. Without the near case two thirds of the training
+# pixels are under 8 px (docs/synthetic.md).
 FAR_BACKGROUND_P = 0.2
-NEAR_BACK_PLANE_P = 0.35
 NEAR_BACK_PLANE_SHARE = (0.4, 0.75)
 
 
@@ -189,7 +188,7 @@ def draw_depths(cfg: SynthConfig, rng: np.random.Generator) -> tuple[float, floa
     depth = rng.random()
     if depth < FAR_BACKGROUND_P:  # far background (almost no disparity)
         d_far = loguniform(rng, 0.2, 1.0)
-    elif depth < FAR_BACKGROUND_P + NEAR_BACK_PLANE_P:
+    elif depth < FAR_BACKGROUND_P + cfg.near_back_plane_p:
         # Near back plane: a wall, a room or a corridor close to the camera fills the view with large
         # disparities, which a scene dominated by its back plane at a few pixels never shows.
         d_far = rng.uniform(*NEAR_BACK_PLANE_SHARE) * d_near
