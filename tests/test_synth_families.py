@@ -74,10 +74,14 @@ def test_training_depths_follow_their_distribution(near_p):
     assert np.all((far[middle] >= 1.0) & (far[middle] <= 0.4 * near[middle]))
 
 
-def test_near_back_plane_share_is_checked():
+def test_near_back_plane_share_is_checked(tmp_path):
     with pytest.raises(synth.SynthConfigError, match="near back plane"):
         synth.SynthConfig(near_back_plane_p=0.9).validate()
     synth.SynthConfig(near_back_plane_p=0.8).validate()
+    # A flag the family would ignore is refused, and nothing is written.
+    with pytest.raises(synth.SynthConfigError, match="randomized family"):
+        synth.generate(tmp_path / "c", synth.SynthConfig(near_back_plane_p=0.3), 1, seed=0, family="classic")
+    assert not (tmp_path / "c").exists()
 
 
 def test_sphere_depth_matches_closed_form():

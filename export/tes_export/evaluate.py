@@ -95,8 +95,8 @@ class BinnedScore:
         g = gt[mask].astype(np.float64)
         e = pred[mask].astype(np.float64) - g
         b = np.searchsorted(self.edges, g, side="right") - 1  # bin i holds [edges[i], edges[i+1])
-        keep = (b >= 0) & (b < len(self.pixels))
         n = len(self.pixels)
+        keep = (b >= 0) & (b < n)
         self.pixels += np.bincount(b[keep], minlength=n)
         self.abs_sum += np.bincount(b[keep], np.abs(e[keep]), minlength=n)
         self.signed_sum += np.bincount(b[keep], e[keep], minlength=n)

@@ -1010,6 +1010,9 @@ def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: 
     cfg.validate()
     if family not in families.FAMILIES:
         raise SynthConfigError(f"unknown family {family!r}: expected one of {list(families.FAMILIES)}")
+    if cfg.near_back_plane_p and family != "randomized":
+        # Only the randomized family draws a back plane depth; elsewhere the flag would do nothing.
+        raise SynthConfigError(f"--near-back-plane-p applies to the randomized family, not {family!r}")
     if sequences < 1:
         raise SynthConfigError(f"--sequences {sequences}: need at least 1")
     if jobs < 1:
