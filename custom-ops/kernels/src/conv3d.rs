@@ -2,6 +2,9 @@ use crate::cpu::{Level, level};
 use crate::parallel::for_each_task;
 use crate::{DisjointOut, KernelError, check_len, element_count};
 
+#[cfg(target_arch = "x86_64")]
+mod winograd;
+
 /// The geometry of a 3D convolution: what ONNX `Conv` / `ConvTranspose` say in their
 /// attributes (one group), plus the activation fused after the bias.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -132,6 +135,34 @@ pub fn conv3d(
     geometry: &Conv3dGeometry,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
+    checked_call(x, x_shape, w, w_shape, b, geometry, out, true)
+}
+
+/// [`conv3d`] on the direct kernel only (no Winograd path), for benchmarks that compare the two.
+#[doc(hidden)]
+pub fn conv3d_direct(
+    x: &[f32],
+    x_shape: [usize; 5],
+    w: &[f32],
+    w_shape: [usize; 5],
+    b: &[f32],
+    geometry: &Conv3dGeometry,
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    checked_call(x, x_shape, w, w_shape, b, geometry, out, false)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn checked_call(
+    x: &[f32],
+    x_shape: [usize; 5],
+    w: &[f32],
+    w_shape: [usize; 5],
+    b: &[f32],
+    geometry: &Conv3dGeometry,
+    out: &mut [f32],
+    winograd: bool,
+) -> Result<(), KernelError> {
     let out_shape = geometry.output_shape(x_shape, w_shape)?;
     check_len("Conv3d x", element_count(&x_shape)?, x.len())?;
     check_len("Conv3d w", element_count(&w_shape)?, w.len())?;
@@ -143,7 +174,9 @@ pub fn conv3d(
     let plan = Plan::new(geometry, x_shape, w_shape, out_shape);
     match level() {
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 | Level::Avx512 => avx2::run(&plan, x, w, b, out),
+        Level::Avx2 | Level::Avx512 if winograd => avx2::run(&plan, x, w, b, out),
+        #[cfg(target_arch = "x86_64")]
+        Level::Avx2 | Level::Avx512 => avx2::direct(&plan, x, w, b, out),
         _ => portable(&plan, x, w, b, out),
     }
     Ok(())
@@ -261,6 +294,11 @@ mod avx2 {
     use std::arch::x86_64::*;
 
     pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+        if super::winograd::applies(p) { super::winograd::run(p, x, w, b, out) } else { direct(p, x, w, b, out) }
+    }
+
+    /// The direct kernel: every convolution (the Winograd path's reference on this CPU).
+    pub(super) fn direct(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
         if p.g.transposed || p.g.strides[2] == 1 {
             // At most 15 of the 16 vector registers: accumulators, inputs, one broadcast (with
             // all 16 LLVM spills one accumulator every tap).
@@ -928,7 +966,6 @@ impl ConvCall {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::levels;
 
     fn lcg(seed: u32, len: usize) -> Vec<f32> {
         let mut s = seed;
@@ -1024,19 +1061,95 @@ mod tests {
         let ys = g.output_shape(xs, ws).unwrap();
         let b = lcg(3, ys[1]);
         let want = reference(&x, xs, &w, ws, &b, &g);
-        for l in levels() {
-            let p = Plan::new(&g, xs, ws, ys);
-            let mut y = vec![f32::NAN; want.len()];
-            match l {
-                #[cfg(target_arch = "x86_64")]
-                Level::Avx2 | Level::Avx512 => avx2::run(&p, &x, &w, &b, &mut y),
-                _ => portable(&p, &x, &w, &b, &mut y),
-            }
-            let tol = 1e-5 * (ws[1] * ws[2] * ws[3] * ws[4]) as f32;
+        let p = Plan::new(&g, xs, ws, ys);
+        let tol = 1e-5 * (ws[1] * ws[2] * ws[3] * ws[4]) as f32;
+        for (path, y) in paths(&p, &x, &w, &b) {
             for (i, (a, e)) in y.iter().zip(&want).enumerate() {
-                assert!((a - e).abs() <= tol, "{l:?} {xs:?} {ws:?} {g:?}: out[{i}] = {a}, want {e}");
+                assert!((a - e).abs() <= tol, "{path} {xs:?} {ws:?} {g:?}: out[{i}] = {a}, want {e}");
             }
         }
+    }
+
+    /// The outputs of every path this CPU runs for `p`: portable, then the direct vector
+    /// kernel and, where it applies, the Winograd one.
+    fn paths(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32]) -> Vec<(&'static str, Vec<f32>)> {
+        let len = p.y.iter().product();
+        let run = |f: &dyn Fn(&mut [f32])| {
+            let mut y = vec![f32::NAN; len];
+            f(&mut y);
+            y
+        };
+        let mut out = vec![("portable", run(&|y| portable(p, x, w, b, y)))];
+        #[cfg(target_arch = "x86_64")]
+        if level() >= Level::Avx2 {
+            out.push(("avx2 direct", run(&|y| avx2::direct(p, x, w, b, y))));
+            if winograd::computes(p) {
+                out.push(("avx2 winograd", run(&|y| winograd::run(p, x, w, b, y))));
+            }
+        }
+        out
+    }
+
+    /// Winograd F(2x2, 3x3) against the definition and the direct kernel, on the geometries
+    /// where its tiles meet an edge: odd heights and widths (half tiles), several and partial
+    /// chunks of 16 tiles, pads 0 to 2 and unequal ones, a D stride, depth 1, batches, and
+    /// output channel counts around its register block of 6.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2")]
+    fn winograd_convolutions_match_the_definition_and_the_direct_kernel() {
+        let mut cases = Vec::new();
+        for (xs, ws, pad) in [
+            ([1, 3, 4, 5, 7], [4, 3, 3, 3, 3], 1),
+            ([1, 12, 5, 9, 75], [12, 12, 3, 3, 3], 1),
+            ([2, 5, 3, 6, 33], [7, 5, 3, 3, 3], 1),
+            ([1, 8, 1, 13, 37], [13, 8, 1, 3, 3], 1),
+            ([1, 4, 5, 8, 20], [6, 4, 3, 3, 3], 0),
+            ([1, 3, 3, 5, 6], [5, 3, 3, 3, 3], 2),
+            ([1, 1, 2, 2, 2], [4, 1, 3, 3, 3], 1),
+        ] {
+            cases.push((xs, ws, geometry(1, pad, false, pad == 1)));
+        }
+        let mut g = geometry(1, 1, false, true);
+        g.strides[0] = 2;
+        cases.push(([1, 6, 7, 10, 40], [8, 6, 3, 3, 3], g));
+        let mut g = geometry(1, 1, false, false);
+        (g.pads_begin, g.pads_end) = ([1, 0, 1], [0, 2, 0]);
+        cases.push(([1, 4, 4, 9, 35], [9, 4, 3, 3, 3], g));
+        for (xs, ws, g) in cases {
+            let ys = g.output_shape(xs, ws).unwrap();
+            let p = Plan::new(&g, xs, ws, ys);
+            assert!(winograd::computes(&p), "{xs:?} {ws:?} {g:?}");
+            check(xs, ws, g);
+            let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+            let b = lcg(3, ys[1]);
+            let out = paths(&p, &x, &w, &b);
+            let (direct, wino) = (&out[1].1, &out[2].1);
+            let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+        }
+    }
+
+    /// What takes the Winograd path and what stays direct.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn winograd_takes_the_stride_one_three_by_three_convolutions() {
+        let plan = |ws: [usize; 5], g: &Conv3dGeometry| {
+            let xs = [1, ws[1], 6, 8, 10];
+            let ys = g.output_shape(xs, ws).unwrap();
+            winograd::applies(&Plan::new(g, xs, ws, ys))
+        };
+        assert!(plan([12, 12, 3, 3, 3], &geometry(1, 1, false, true)));
+        assert!(plan([12, 24, 1, 3, 3], &geometry(1, 1, false, true)));
+        assert!(plan([4, 6, 3, 3, 3], &geometry(1, 0, false, false)));
+        assert!(!plan([1, 12, 3, 3, 3], &geometry(1, 1, false, true)), "one output channel");
+        assert!(!plan([12, 12, 1, 3, 3], &geometry(1, 1, false, true)), "12 (input channel, D tap) pairs");
+        assert!(!plan([12, 5, 3, 3, 3], &geometry(1, 1, false, true)), "15 pairs");
+        assert!(!plan([12, 12, 3, 3, 3], &geometry(2, 1, false, true)), "strided");
+        assert!(!plan([12, 12, 1, 1, 1], &geometry(1, 0, false, true)), "1 x 1");
+        let mut dilated = geometry(1, 2, false, true);
+        dilated.dilations = [1, 2, 2];
+        assert!(!plan([12, 12, 1, 3, 3], &dilated), "dilated");
     }
 
     #[test]

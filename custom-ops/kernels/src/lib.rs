@@ -60,7 +60,7 @@ pub mod operators;
 mod spatial_warp;
 
 pub use conv3d::{
-    CONV_OPERATORS, CONV_SINCE_VERSION, Conv3dGeometry, ConvCall, ConvOperator, conv_operator, conv3d,
+    CONV_OPERATORS, CONV_SINCE_VERSION, Conv3dGeometry, ConvCall, ConvOperator, conv_operator, conv3d, conv3d_direct,
 };
 pub use cost_volume_warp::cost_volume_warp;
 pub use disparity_regression::disparity_regression;
