@@ -23,6 +23,10 @@ fn main() {
         ("2D 24->24 66x87", [1, 24, 1, 66, 87], [24, 24, 1, 3, 3], 1, 1, false),
         ("2D 36->36 66x87", [1, 36, 1, 66, 87], [36, 36, 1, 3, 3], 1, 1, false),
     ] {
+        // `PROBE_ONLY=NAME`: that convolution alone (for a profiler).
+        if std::env::var("PROBE_ONLY").is_ok_and(|only| only != name) {
+            continue;
+        }
         // A 2D convolution is one of depth 1: no padding along D.
         let pd = if ws[2] == 1 { 0 } else { p };
         let g = Conv3dGeometry {
