@@ -4,6 +4,8 @@ code with the training data (checked by tracing every Python function call)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 
 import numpy as np
@@ -82,6 +84,107 @@ def test_near_back_plane_share_is_checked(tmp_path):
     with pytest.raises(synth.SynthConfigError, match="randomized family"):
         synth.generate(tmp_path / "c", synth.SynthConfig(near_back_plane_p=0.3), 1, seed=0, family="classic")
     assert not (tmp_path / "c").exists()
+
+
+def test_side_walls_share_is_checked(tmp_path):
+    import h5py
+
+    for bad in (-0.1, 1.1):
+        with pytest.raises(synth.SynthConfigError, match="side walls"):
+            synth.SynthConfig(side_walls_p=bad).validate()
+    synth.SynthConfig(side_walls_p=1.0).validate()
+    # A flag the family would ignore is refused, and nothing is written.
+    for family in ("classic", "heldout-corridor"):
+        with pytest.raises(synth.SynthConfigError, match="randomized family"):
+            synth.generate(tmp_path / family, synth.SynthConfig(side_walls_p=0.3), 1, seed=0, family=family)
+        assert not (tmp_path / family).exists()
+    small = ["--size", "24x32", "--duration-s", "0.2", "--sequences", "1"]
+    assert synth.main(["--out", str(tmp_path / "cli"), *small, "--side-walls-p", "0.3"]) == 2
+    assert not (tmp_path / "cli").exists()
+    # The flag reaches the family (and is recorded with the sequence's settings).
+    assert synth.main(["--out", str(tmp_path / "r"), *small, "--family", "randomized", "--side-walls-p", "0.6"]) == 0
+    with h5py.File(tmp_path / "r" / "seq_000" / "synthetic" / "ground_truth.h5") as f:
+        assert json.loads(f.attrs["config"])["side_walls_p"] == 0.6
+
+
+def _side_walls(scene, plain_scene):
+    """The primitives a side walls draw added to the scene drawn without them, and their planes ``n.X = c``
+    with ``n`` pointing from the camera to the wall (the scene without them comes first, unchanged)."""
+    n_plain = len(plain_scene.primitives)
+    for a, b in zip(plain_scene.primitives, scene.primitives[:n_plain]):
+        assert a.shape == b.shape and np.array_equal(a.origin, b.origin) and np.array_equal(a.axis_u, b.axis_u)
+    walls = []
+    for k in range(n_plain, len(scene.primitives)):
+        prim = scene.primitives[k]
+        n = prim.normal / np.linalg.norm(prim.normal)
+        n = n * np.sign(n @ prim.origin)
+        walls.append((k, prim, n, float(n @ prim.origin)))
+    return walls
+
+
+def test_side_walls_recede_beside_the_camera():
+    """With P=1 every sequence gets one or two vertical planes within 25 degrees of the optical axis
+    beside the camera (neither camera reaches them). Where the border column on a wall's side sees
+    the wall, its disparity is the plane's ``f b (n . R r) / (c - n . centre)``, larger than one
+    column further in (rising towards the border) and below max_disp at every pose."""
+    base = dataclasses.replace(SMALL, side_walls_p=1.0)
+    steps = SMALL.window_us // SMALL.render_step_us
+    counts, seen = [], 0
+    for i in range(8):
+        _, plain, _ = randomized.build(SMALL, families.family_rng("randomized", 0, i))
+        cfg, scene, traj = randomized.build(base, families.family_rng("randomized", 0, i))
+        cam = synth.make_camera(cfg)
+        walls = _side_walls(scene, plain)
+        counts.append(len(walls))
+        for k, prim, n, c in walls:
+            assert prim.shape == "plane" and abs(n[1]) < 1e-12 and abs(n[0]) >= np.cos(np.radians(25)) - 1e-12
+            assert (c - traj.centre @ n).min() > 0 and (c - traj.right_centre(cam.baseline) @ n).min() > 0
+            border = 0 if n[0] < 0 else cam.width - 1
+            inner = border + (1 if n[0] < 0 else -1)
+            ys = np.arange(cam.height, dtype=np.float64)[None]
+            d = {}
+            for col in (border, inner):
+                hit = synth.cast(scene, cam, traj.rotation, traj.centre, np.full_like(ys, col), ys, shade=False)
+                rays = np.stack(np.broadcast_arrays((col - cam.cx) / cam.focal, (ys - cam.cy) / cam.focal, 1.0), -1)
+                reach = np.einsum("i,tij,tpj->tp", n, traj.rotation, rays)
+                closed = cam.focal_baseline * reach / (c - traj.centre @ n)[:, None]
+                on = hit.primitive == k
+                np.testing.assert_allclose(cam.focal_baseline / hit.depth[on], closed[on], rtol=1e-9)
+                assert closed.max() < cfg.max_disp
+                d[col] = np.where(on, closed, np.nan)
+            both = ~np.isnan(d[border]) & ~np.isnan(d[inner])
+            assert np.all(d[border][both] > d[inner][both])
+            seen += bool(both.any())
+        gt = synth.compute_ground_truth(scene, cam, traj, steps, cfg.num_windows)
+        assert gt.disparity.max() < cfg.max_disp
+    assert set(counts) == {1, 2}, counts
+    assert seen >= 0.75 * sum(counts), (seen, counts)  # most walls show at their border (objects may hide some)
+
+
+def test_side_walls_leave_the_rest_of_the_stream_alone():
+    """The walls come from a generator spawned off the sequence's: at P=0 nothing is spawned (the
+    family draws what it drew before the flag), and at P>0 the sequence's own stream is where it was
+    without them, so a sequence that draws no wall is the P=0 sequence, events included."""
+    rng = families.family_rng("randomized", 0, 3)
+    randomized.build(SMALL, rng)
+    assert rng.bit_generator.seed_seq.n_children_spawned == 0
+    some = dataclasses.replace(SMALL, side_walls_p=0.5)
+    plain_next, walled, bare = [], [], []
+    for i in range(6):
+        rng0, rng1 = families.family_rng("randomized", 0, i), families.family_rng("randomized", 0, i)
+        _, plain, traj0 = randomized.build(SMALL, rng0)
+        _, scene, traj1 = randomized.build(some, rng1)
+        assert rng0.random() == rng1.random()
+        np.testing.assert_array_equal(traj0.centre, traj1.centre)
+        (walled if len(_side_walls(scene, plain)) else bare).append(i)
+    assert walled and bare, (walled, bare)
+    a = families.simulate("randomized", SMALL, 0, bare[0])
+    b = families.simulate("randomized", some, 0, bare[0])
+    np.testing.assert_array_equal(a.gt.disparity, b.gt.disparity)
+    for side in ("left", "right"):
+        ea, eb = getattr(a, side), getattr(b, side)
+        for field in ("x", "y", "t", "p"):
+            np.testing.assert_array_equal(getattr(ea, field), getattr(eb, field))
 
 
 def test_sphere_depth_matches_closed_form():

@@ -92,6 +92,9 @@ class SynthConfig:
     # randomized family only: share of sequences whose back plane is near (0.4-0.75 of the nearest
     # disparity). 0 keeps the draws of the data the shipped model was trained on.
     near_back_plane_p: float = 0.0
+    # randomized family only: share of sequences with one or two side walls receding beside the
+    # camera (a street, corridor or shelf). 0 keeps the draws of the data the shipped model was trained on.
+    side_walls_p: float = 0.0
 
     @property
     def focal(self) -> float:
@@ -151,6 +154,8 @@ class SynthConfig:
         if not (0.0 <= self.near_back_plane_p <= 0.8):
             raise bad(f"near back plane share {self.near_back_plane_p}: expected within [0, 0.8] "
                       "(the far background takes 0.2)")
+        if not (0.0 <= self.side_walls_p <= 1.0):
+            raise bad(f"side walls share {self.side_walls_p}: expected within [0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1013,6 +1018,9 @@ def generate(out: Path, cfg: SynthConfig, sequences: int, seed: int, overwrite: 
     if cfg.near_back_plane_p and family != "randomized":
         # Only the randomized family draws a back plane depth; elsewhere the flag would do nothing.
         raise SynthConfigError(f"--near-back-plane-p applies to the randomized family, not {family!r}")
+    if cfg.side_walls_p and family != "randomized":
+        # Only the randomized family adds side walls; elsewhere the flag would do nothing.
+        raise SynthConfigError(f"--side-walls-p applies to the randomized family, not {family!r}")
     if sequences < 1:
         raise SynthConfigError(f"--sequences {sequences}: need at least 1")
     if jobs < 1:
@@ -1078,6 +1086,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--near-back-plane-p", type=float, default=d.near_back_plane_p,
                    help="randomized family: share of sequences whose back plane is near, 0.4-0.75 of "
                         "the nearest disparity (default 0, the shipped model's data; at most 0.8)")
+    p.add_argument("--side-walls-p", type=float, default=d.side_walls_p,
+                   help="randomized family: share of sequences with one or two side walls receding "
+                        "beside the camera, up to 25 degrees off its axis (default 0, the shipped "
+                        "model's data)")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -1096,7 +1108,8 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
                        contrast_sigma=args.contrast_sigma, refractory_us=args.refractory_us,
                        noise_rate_hz=args.noise_hz, supersample=args.supersample,
                        hot_pixel_fraction=args.hot_pixels, hot_pixel_rate_hz=args.hot_pixel_hz,
-                       t_offset_us=args.t_offset_us, near_back_plane_p=args.near_back_plane_p)
+                       t_offset_us=args.t_offset_us, near_back_plane_p=args.near_back_plane_p,
+                       side_walls_p=args.side_walls_p)
 
 
 def run(args: argparse.Namespace) -> int:

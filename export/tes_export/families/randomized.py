@@ -25,6 +25,12 @@ NEAR_SHARE = ((6 / 48, 24 / 48), (24 / 48, 44 / 48))
 # pixels are under 8 px (docs/synthetic.md).
 FAR_BACKGROUND_P = 0.2
 NEAR_BACK_PLANE_SHARE = (0.4, 0.75)
+# Side walls (p SynthConfig.side_walls_p): vertical planes beside the camera, up to SIDE_WALL_YAW
+# off its axis, nearest at the image border (SIDE_WALL_SHARE of d_near). Floors and ceilings recede
+# vertically and the slanted layout stops at 60 degrees: without them no training surface is seen
+# at a grazing angle from the side, as a corridor's or a street's walls are.
+SIDE_WALL_YAW = math.radians(25.0)
+SIDE_WALL_SHARE = (0.5, 0.95)
 
 
 def loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -106,7 +112,9 @@ def random_layout(cfg: SynthConfig, cam: StereoCamera, traj: Trajectory, rng: np
 
     Layouts: ``objects`` (2-8 rectangles, discs and spheres, a third slanted), ``clutter`` (10-25
     small ones), ``slanted`` (1-3 large planes slanted up to 60 degrees), ``planes`` (2-5
-    fronto-parallel rectangles). Nearness is checked against every camera pose.
+    fronto-parallel rectangles). Nearness is checked against every camera pose. Side walls
+    (``side_walls``) come last, from a generator of their own, so that without them the draws are
+    those of the data the shipped model was trained on.
     """
     fb = cam.focal_baseline
     z_cam_max = float(traj.centre[:, 2].max())
@@ -178,7 +186,46 @@ def random_layout(cfg: SynthConfig, cam: StereoCamera, traj: Trajectory, rng: np
         v0 = rng.uniform(0.0, 0.9) * (cam.height - 1)
         origin = np.array([(u0 - cam.cx) / cam.focal * z + centre_xy[0], (v0 - cam.cy) / cam.focal * z + centre_xy[1], z])
         add(kind, origin, au, av, half_u, half_v, z)
+    if cfg.side_walls_p:
+        # Spawned, not drawn: the sequence's own stream (the event simulator's too) is left as it was.
+        walls_rng = rng.spawn(1)[0]
+        if walls_rng.random() < cfg.side_walls_p:
+            for wall in side_walls(cam, traj, walls_rng, d_near, d_far, texel_px):
+                prims.append(wall)
+                textures.append(random_texture(walls_rng))
     return Scene(tuple(prims), np.stack(textures))
+
+
+def side_walls(cam: StereoCamera, traj: Trajectory, rng: np.random.Generator, d_near: float, d_far: float,
+               texel_px: float) -> list[Primitive]:
+    """One or two vertical planes left and/or right of the camera (both p 0.5), receding to the back plane.
+
+    Each is turned up to SIDE_WALL_YAW about the vertical (towards the axis ahead or away from it)
+    and placed so that its disparity at the image border peaks at U(SIDE_WALL_SHARE) ``d_near``
+    (above the back plane, so it shows). A plane ``n.X = c`` has disparity ``f b (n.R r) / (c -
+    n.centre)`` on the ray ``r``, linear in the pixel, so its largest value over the image is at a
+    corner: ``c`` is the smallest offset that keeps every corner of every pose at most that, and
+    both cameras at least a quarter baseline short of the wall.
+    """
+    fb = cam.focal_baseline
+    corners = np.array([[(x - cam.cx) / cam.focal, (y - cam.cy) / cam.focal, 1.0]
+                        for x in (0.0, cam.width - 1.0) for y in (0.0, cam.height - 1.0)])
+    rays = traj.rotation @ corners.T  # [T, 3, 4]: the image corners' rays in the world
+    sides = (-1, 1) if rng.random() < 0.5 else (int(rng.choice([-1, 1])),)
+    walls = []
+    for side in sides:
+        yaw = rng.uniform(-1.0, 1.0) * SIDE_WALL_YAW  # > 0: the wall runs towards the axis ahead
+        normal = np.array([side * math.cos(yaw), 0.0, math.sin(yaw)])  # from the camera to the wall
+        along = np.array([-side * math.sin(yaw), 0.0, math.cos(yaw)])
+        lo = min(max(SIDE_WALL_SHARE[0], 1.15 * d_far / d_near), 0.9)
+        d_wall = rng.uniform(lo, SIDE_WALL_SHARE[1]) * d_near
+        reach = np.einsum("i,tij->tj", normal, rays).max(1)  # n.R r at the pose's outermost corner
+        gap = 0.25 * cam.baseline
+        offset = max(float((traj.centre @ normal + np.maximum(fb * reach / d_wall, gap)).max()),
+                     float((traj.right_centre(cam.baseline) @ normal).max()) + gap)
+        walls.append(Primitive("plane", offset * normal, along, np.array([0.0, 1.0, 0.0]), 0.0, 0.0,
+                               texel_m=texel_px * 2.0 * fb / d_wall / cam.focal))
+    return walls
 
 
 def draw_depths(cfg: SynthConfig, rng: np.random.Generator) -> tuple[float, float]:
