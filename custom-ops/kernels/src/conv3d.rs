@@ -119,13 +119,16 @@ impl Conv3dGeometry {
 /// (about 50 GFLOP/s on a 2-core AVX2 machine, 25 for the transposed ones). Here each output
 /// row is accumulated in registers straight from the input rows: 8 output columns per vector
 /// with the weights broadcast for stride-1 convolutions, 8 output channels per vector with the
-/// input broadcast for the strided and transposed ones.
+/// input broadcast for the strided and transposed ones. On AVX2 machines the stride-1 3 x 3
+/// (x kD) convolutions run through Winograd's F(2x2, 3x3) instead (`winograd.rs`): 16
+/// multiplications per 2 x 2 outputs where the direct sum needs 36.
 ///
 /// * `x`: `[N, C_in, D, H, W]`; `w`: `[C_out, C_in, kD, kH, kW]` (transposed: `[C_in, C_out,
 ///   ...]`); `b`: `[C_out]`; `out`: [`Conv3dGeometry::output_shape`], overwritten.
 ///
 /// Plain IEEE arithmetic (summation order differs from ONNX Runtime's: results agree to
-/// rounding); NaN or infinity in an input propagates to the outputs that read it.
+/// rounding); NaN or infinity in an input makes the outputs that read it non-finite, and only
+/// those (on the Winograd path an infinity may come out as NaN: its transforms subtract inputs).
 pub fn conv3d(
     x: &[f32],
     x_shape: [usize; 5],
@@ -1127,6 +1130,28 @@ mod tests {
             let (direct, wino) = (&out[1].1, &out[2].1);
             let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+        }
+    }
+
+    /// An infinity in the input makes exactly the outputs whose window holds it non-finite, on
+    /// every path: Winograd's transforms mix a tile's inputs but keep them from the outputs that
+    /// do not read them.
+    #[test]
+    fn an_infinite_input_reaches_only_the_outputs_that_read_it() {
+        let (xs, ws, g) = ([1, 12, 3, 7, 21], [6, 12, 3, 3, 3], geometry(1, 1, false, false));
+        let ys = g.output_shape(xs, ws).unwrap();
+        let (mut x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+        let b = lcg(3, ys[1]);
+        // Channel 5, depth 1, row 4, column 9.
+        let at = [1usize, 4, 9];
+        x[(((5 * xs[2] + at[0]) * xs[3]) + at[1]) * xs[4] + at[2]] = f32::INFINITY;
+        let p = Plan::new(&g, xs, ws, ys);
+        for (path, y) in paths(&p, &x, &w, &b) {
+            for (i, v) in y.iter().enumerate() {
+                let o = [i / (ys[3] * ys[4]) % ys[2], i / ys[4] % ys[3], i % ys[4]];
+                let reads = (0..3).all(|a| o[a].abs_diff(at[a]) <= 1);
+                assert_eq!(!v.is_finite(), reads, "{path}: output {o:?} = {v}");
+            }
         }
     }
 
