@@ -2,7 +2,7 @@
 //! `ConvTranspose3d`, `Conv2d`, `tes_kernels::conv3d`): the 5-D ones by `tes convert` on every
 //! subgraph and on the fused graph; the 4-D ones by the runtime when it loads a graph on tract
 //! (whose own 2D convolutions ran the encoders 2.5x slower than ONNX Runtime; ONNX Runtime's
-//! are faster than the kernel's, so a package keeps them).
+//! run them as fast as the kernel does, so a package keeps them).
 //!
 //! The cost-volume aggregation of the network (Table B1: the 3D convolutions, the hourglasses'
 //! strided and transposed convolutions, the classifiers) is most of a frame, and ONNX Runtime
