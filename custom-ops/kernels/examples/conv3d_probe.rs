@@ -43,21 +43,21 @@ fn main() {
         let w = vec![0.01f32; ws.iter().product()];
         let b = vec![0.0f32; ys[1]];
         let mut y = vec![0.0f32; ys.iter().product()];
-        let kernels: [(&str, Conv); 2] = [("dispatched", conv3d), ("direct", conv3d_direct)];
+        let kernels: [Conv; 2] = [conv3d, conv3d_direct];
         let mut best = [f64::MAX; 2];
-        for f in kernels.map(|k| k.1) {
+        for f in kernels {
             f(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
         }
         for i in 0..30 {
             // Alternate which goes first: the second of a pair runs on warmer threads.
             for k in [i % 2, 1 - i % 2] {
-                let f = kernels[k].1;
+                let f = kernels[k];
                 let t0 = Instant::now();
                 f(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
                 best[k] = best[k].min(t0.elapsed().as_secs_f64());
             }
         }
-        // Every input value meets C_out k^3 weights (transposed); every output value C_in k^3.
+        // Every input value meets C_out kD kH kW weights (transposed); every output value C_in kD kH kW.
         let cells = if t { xs.iter().product::<usize>() } else { ys.iter().product::<usize>() };
         let macs = cells * ws[1] * ws[2] * ws[3] * ws[4];
         let rate = |s: f64| 2.0 * macs as f64 / s / 1e9;

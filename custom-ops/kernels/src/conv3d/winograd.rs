@@ -85,7 +85,8 @@ pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]
     let out = DisjointOut::new(out);
     let (tile_rows, chunks) = (yh.div_ceil(2), yw.div_ceil(2 * TILES));
     for_each_task(batch * tile_rows * chunks, |t| {
-        SCRATCH.with_borrow_mut(|scratch| task(p, x, &u, b, out, t, scratch));
+        let tile = (t / (tile_rows * chunks), t / chunks % tile_rows, t % chunks);
+        SCRATCH.with_borrow_mut(|scratch| task(p, x, &u, b, out, tile, scratch));
     });
 }
 
@@ -103,13 +104,18 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::default();
 }
 
-/// Task `t`: one row of tiles, one chunk, every output depth.
-fn task(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: DisjointOut, t: usize, scratch: &mut Scratch) {
-    let [_, cout, _, yh, yw] = p.y;
-    let (tile_rows, chunks) = (yh.div_ceil(2), yw.div_ceil(2 * TILES));
-    let blocks = cout.div_ceil(OB);
+/// One task: batch item `n`, row `ty` of tiles, chunk `chunk` of 16 tiles, every output depth.
+fn task(
+    p: &Plan<'_>,
+    x: &[f32],
+    u: &[f32],
+    b: &[f32],
+    out: DisjointOut,
+    (n, ty, chunk): (usize, usize, usize),
+    scratch: &mut Scratch,
+) {
+    let blocks = p.cout.div_ceil(OB);
     let plane = 16 * p.cin * TILES;
-    let (n, ty, chunk) = (t / (tile_rows * chunks), t / chunks % tile_rows, t % chunks);
     let kd = p.k[0];
     let Scratch { ring, held, m, slots } = scratch;
     // Every value of a ring slot and of `m` is written before it is read: no zeroing.
