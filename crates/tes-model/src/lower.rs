@@ -1,8 +1,10 @@
 //! Lowering ONNX's convolutions to the `tes` convolution operators (`Conv3d`,
 //! `ConvTranspose3d`, `Conv2d`, `tes_kernels::conv3d`): the 5-D ones by `tes convert` on every
-//! subgraph and on the fused graph; the 4-D ones by the runtime when it loads a graph on tract
-//! (whose own 2D convolutions ran the encoders 2.5x slower than ONNX Runtime; ONNX Runtime's
-//! run them as fast as the kernel does, so a package keeps them).
+//! subgraph and on the fused graph; the 4-D ones by the runtime when it loads a graph: on
+//! tract all of them (its own 2D convolutions ran the encoders 2.5x slower than ONNX
+//! Runtime), on ONNX Runtime those the kernel runs by Winograd on the machine at hand
+//! ([`lower_convolutions_where`] with `Conv3dGeometry::runs_winograd`; ONNX Runtime's own are
+//! as fast as the direct kernel), so a package keeps them as ONNX wrote them.
 //!
 //! The cost-volume aggregation of the network (Table B1: the 3D convolutions, the hourglasses'
 //! strided and transposed convolutions, the classifiers) is most of a frame, and ONNX Runtime
@@ -129,6 +131,22 @@ fn geometry_attributes(n: &pb::NodeProto, kernel: &[i64], transposed: bool) -> O
     Some(out)
 }
 
+/// Whether `take` accepts the geometry of the `tes` attributes `attrs` with weights `w_dims`.
+fn take_geometry(
+    op: &tes_kernels::ConvOperator,
+    attrs: &[pb::AttributeProto],
+    w_dims: &[i64],
+    take: &impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5]) -> bool,
+) -> bool {
+    let ints = |name: &str| attrs.iter().find(|a| a.name == name).map(|a| a.ints.clone());
+    let Ok(g) = op.geometry(ints("strides"), ints("pads"), ints("output_padding"), ints("dilations"), None) else {
+        return false;
+    };
+    let d: Vec<usize> = w_dims.iter().map(|&d| d.max(0) as usize).collect();
+    let w = if d.len() == 4 { [d[0], d[1], 1, d[2], d[3]] } else { [d[0], d[1], d[2], d[3], d[4]] };
+    take(&g, w)
+}
+
 /// A name not yet used in the graph.
 fn fresh(used: &mut HashSet<String>, base: String) -> String {
     let mut name = base.clone();
@@ -164,6 +182,16 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
 /// `Constant` nodes that only forwarded weights too); the model imports domain `tes` when a
 /// node was lowered.
 pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowered {
+    lower_convolutions_where(model, spatial, |_, _| true)
+}
+
+/// [`lower_convolutions`] of the nodes whose geometry and 5-D weight shape (a 2D
+/// convolution's as one of depth 1) `take` accepts.
+pub fn lower_convolutions_where(
+    model: &mut pb::ModelProto,
+    spatial: &[usize],
+    take: impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5]) -> bool,
+) -> Lowered {
     let mut done = Lowered::default();
     let Some(g) = model.graph.as_mut() else {
         return done;
@@ -217,6 +245,9 @@ pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowe
             let Some(mut attrs) = geometry_attributes(n, &w_dims[2..], transposed) else {
                 continue;
             };
+            if !take_geometry(op, &attrs, &w_dims, &take) {
+                continue;
+            }
             let cout = if transposed { w_dims[1] } else { w_dims[0] } as usize;
             let mut b = match n.input.get(2).filter(|s| !s.is_empty()) {
                 None => vec![0.0f32; cout],

@@ -75,9 +75,6 @@ impl Plan {
         let make_graph = |file: &str, fused: bool, outputs: &mut Vec<String>| -> Result<Graph> {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
-            // The fused graph's custom nodes, and the subgraphs' 5-D convolutions that `tes
-            // convert` lowered to `tes::Conv3d`: a graph that imports domain `tes` gets its ops.
-            let tes_ops = proto.opset_import.iter().any(|o| o.domain == "tes");
             let mut bytes = bytes;
             if fused && ort_config.is_none() {
                 // The fused graph carries few shapes; the subgraphs' value infos give tract
@@ -91,6 +88,19 @@ impl Plan {
                     bytes = tes_model::graph::encode_model(&proto);
                 }
             }
+            if ort_config.is_some() && std::env::var("TES_ORT_KEEP_2D").is_err() {
+                // The 2D convolutions the kernel runs by Winograd (the encoders' 24-84 channel
+                // ones) are faster there than ONNX Runtime's own (docs/runtime.md). After
+                // `expose`: a tensor that is a graph output is never fused away.
+                let lowered = tes_model::lower::lower_convolutions_where(&mut proto, &[2], |g, w| g.runs_winograd(w));
+                if lowered.convolutions > 0 {
+                    bytes = tes_model::graph::encode_model(&proto);
+                }
+            }
+            // The fused graph's custom nodes, the subgraphs' 5-D convolutions that `tes
+            // convert` lowered and the 2D ones lowered here: a graph that imports domain `tes`
+            // gets its ops.
+            let tes_ops = proto.opset_import.iter().any(|o| o.domain == "tes");
             Ok(match &ort_config {
                 Some((env, threads)) => Graph::Ort(OrtGraph::new(
                     OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops: tes_ops },

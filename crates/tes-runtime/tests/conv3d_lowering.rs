@@ -263,3 +263,45 @@ fn two_d_convolutions_lower_to_conv2d() {
     assert_eq!(lower_conv3d(&mut lowered).convolutions, 1);
     assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, 2D and 3D lowered");
 }
+
+/// What the runtime lowers on ONNX Runtime (`lower_convolutions_where` with
+/// `Conv3dGeometry::runs_winograd`): on an AVX2 machine the stride-1 3x3 convolutions with at
+/// least 4 output and 16 input channels, dilated ones too where the pads are multiples of the
+/// dilation; not a pad of 1 with dilation 2, a strided one or one with 4 input channels. The
+/// outputs are ONNX Runtime's own, with the lowered nodes on the Winograd path.
+#[test]
+fn the_convolutions_winograd_runs_lower_for_onnx_runtime() {
+    const X2: [i64; 4] = [1, 16, 11, 37];
+    let mut inits = vec![
+        init("wa", &[16, 16, 3, 3], lcg(1, 16 * 16 * 9, 0.3, 0.0)),
+        init("wb", &[6, 16, 3, 3], lcg(2, 6 * 16 * 9, 0.3, 0.0)),
+        init("bb", &[6], lcg(3, 6, 1.0, 0.0)),
+        init("wc", &[12, 16, 3, 3], lcg(4, 12 * 16 * 9, 0.3, 0.0)),
+        init("wd", &[4, 16, 3, 3], lcg(5, 4 * 16 * 9, 0.3, 0.0)),
+        init("we", &[8, 4, 3, 3], lcg(6, 8 * 4 * 9, 0.3, 0.0)),
+    ];
+    inits.extend(bn_params("bna", 16, 10));
+    let nodes = vec![
+        node("Conv", &["x", "wa"], "a1", vec![ints("pads", &[1; 4])]),
+        bn("bna", "a1", "a2"),
+        node("Relu", &["a2"], "a3", vec![]),
+        node("Conv", &["a3", "wb", "bb"], "b1", vec![ints("pads", &[2; 4]), ints("dilations", &[2, 2])]),
+        node("Conv", &["a3", "wc"], "c1", vec![ints("pads", &[1; 4]), ints("dilations", &[2, 2])]),
+        node("Conv", &["a3", "wd"], "d1", vec![ints("pads", &[1; 4]), ints("strides", &[2, 2])]),
+        node("Conv", &["d1", "we"], "e1", vec![ints("pads", &[1; 4])]),
+    ];
+    let names = ["b1", "c1", "e1"];
+    let original = graph_model("winograd_cases", nodes, inits, &X2, &names);
+    let mut lowered = original.clone();
+    let done = tes_model::lower::lower_convolutions_where(&mut lowered, &[2], |g, w| g.runs_winograd(w));
+    let ops: Vec<&str> = lowered.graph.as_ref().unwrap().node.iter().map(|n| n.op_type.as_str()).collect();
+    if tes_kernels::cpu::level() >= tes_kernels::cpu::Level::Avx2 {
+        assert_eq!(done, Lowered { convolutions: 2, batch_norms: 1, relus: 1 });
+        assert_eq!(ops, ["Conv2d", "Conv2d", "Conv", "Conv", "Conv"]);
+    } else {
+        // Elsewhere the kernel has no Winograd path and ONNX Runtime keeps its convolutions.
+        assert_eq!(done, Lowered::default());
+    }
+    let reference = run_ort_with(&original, &X2, &names);
+    assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, Winograd's lowered");
+}

@@ -13,15 +13,19 @@ type Conv = fn(&[f32], [usize; 5], &[f32], [usize; 5], &[f32], &Conv3dGeometry, 
 
 fn main() {
     rayon::ThreadPoolBuilder::new().num_threads(std::env::var("PROBE_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2)).build_global().unwrap();
-    for (name, xs, ws, s, p, t) in [
-        ("12->12", [1usize, 12, 12, 66, 87], [12usize, 12, 3, 3, 3], 1usize, 1usize, false),
-        ("24->12", [1, 24, 12, 66, 87], [12, 24, 3, 3, 3], 1, 1, false),
-        ("7^3 s3", [1, 12, 12, 66, 87], [24, 12, 7, 7, 7], 3, 2, false),
-        ("T 7^3 s3", [1, 24, 4, 22, 29], [24, 12, 7, 7, 7], 3, 2, true),
-        ("32->32", [1, 32, 48, 30, 40], [32, 32, 3, 3, 3], 1, 1, false),
-        ("2D 12->12 132x174", [1, 12, 1, 132, 174], [12, 12, 1, 3, 3], 1, 1, false),
-        ("2D 24->24 66x87", [1, 24, 1, 66, 87], [24, 24, 1, 3, 3], 1, 1, false),
-        ("2D 36->36 66x87", [1, 36, 1, 66, 87], [36, 36, 1, 3, 3], 1, 1, false),
+    // (name, input, weights, stride, pad, transposed, dilation over H and W)
+    for (name, xs, ws, s, p, t, dil) in [
+        ("12->12", [1usize, 12, 12, 66, 87], [12usize, 12, 3, 3, 3], 1usize, 1usize, false, 1usize),
+        ("24->12", [1, 24, 12, 66, 87], [12, 24, 3, 3, 3], 1, 1, false, 1),
+        ("12->1 classifier", [1, 12, 12, 66, 87], [1, 12, 3, 3, 3], 1, 1, false, 1),
+        ("7^3 s3", [1, 12, 12, 66, 87], [24, 12, 7, 7, 7], 3, 2, false, 1),
+        ("T 7^3 s3", [1, 24, 4, 22, 29], [24, 12, 7, 7, 7], 3, 2, true, 1),
+        ("32->32", [1, 32, 48, 30, 40], [32, 32, 3, 3, 3], 1, 1, false, 1),
+        ("2D 12->12 132x174", [1, 12, 1, 132, 174], [12, 12, 1, 3, 3], 1, 1, false, 1),
+        ("2D 24->24 66x87", [1, 24, 1, 66, 87], [24, 24, 1, 3, 3], 1, 1, false, 1),
+        ("2D 36->36 66x87", [1, 36, 1, 66, 87], [36, 36, 1, 3, 3], 1, 1, false, 1),
+        ("2D 36->36 66x87 dilation 2", [1, 36, 1, 66, 87], [36, 36, 1, 3, 3], 1, 2, false, 2),
+        ("2D 84->36 66x87", [1, 84, 1, 66, 87], [36, 84, 1, 3, 3], 1, 1, false, 1),
     ] {
         // `PROBE_ONLY=NAME`: that convolution alone (for a profiler).
         if std::env::var("PROBE_ONLY").is_ok_and(|only| only != name) {
@@ -34,7 +38,7 @@ fn main() {
             pads_begin: [pd, p, p],
             pads_end: [pd, p, p],
             output_padding: [0; 3],
-            dilations: [1; 3],
+            dilations: [1, dil, dil],
             transposed: t,
             relu: true,
         };

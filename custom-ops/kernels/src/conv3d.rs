@@ -53,6 +53,23 @@ impl Conv3dGeometry {
         Ok(out)
     }
 
+    /// Whether [`conv3d`] runs a convolution of this geometry with weights `w_shape` through
+    /// Winograd's F(2x2, 3x3) on this CPU (an AVX2 machine): where the runtime hands ONNX
+    /// Runtime's 2D convolutions to the kernel, which is faster there (docs/runtime.md).
+    pub fn runs_winograd(&self, w_shape: [usize; 5]) -> bool {
+        let (cin, cout) = self.channels(w_shape);
+        #[cfg(target_arch = "x86_64")]
+        {
+            let k = [w_shape[2], w_shape[3], w_shape[4]];
+            level() >= Level::Avx2 && winograd::applies(self, k, cin, cout)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (cin, cout);
+            false
+        }
+    }
+
     /// The output size along spatial axis `a` (0: D) of an input size `n` and kernel size `k`.
     fn axis_output(&self, a: usize, n: usize, k: usize) -> Result<usize, KernelError> {
         let (s, d) = (self.strides[a], self.dilations[a]);
@@ -120,8 +137,9 @@ impl Conv3dGeometry {
 /// row is accumulated in registers straight from the input rows: 8 output columns per vector
 /// with the weights broadcast for stride-1 convolutions, 8 output channels per vector with the
 /// input broadcast for the strided and transposed ones. On AVX2 machines the stride-1 3 x 3
-/// (x kD) convolutions run through Winograd's F(2x2, 3x3) instead (`winograd.rs`): 16
-/// multiplications per 2 x 2 outputs where the direct sum needs 36.
+/// (x kD) convolutions run through Winograd's F(2x2, 3x3) instead (`winograd.rs`; dilated
+/// ones over a mosaic of their input's phases): 16 multiplications per 2 x 2 outputs where the
+/// direct sum needs 36.
 ///
 /// * `x`: `[N, C_in, D, H, W]`; `w`: `[C_out, C_in, kD, kH, kW]` (transposed: `[C_in, C_out,
 ///   ...]`); `b`: `[C_out]`; `out`: [`Conv3dGeometry::output_shape`], overwritten.
@@ -297,7 +315,11 @@ mod avx2 {
     use std::arch::x86_64::*;
 
     pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
-        if super::winograd::applies(p) { super::winograd::run(p, x, w, b, out) } else { direct(p, x, w, b, out) }
+        if super::winograd::applies(p.g, p.k, p.cin, p.cout) {
+            super::winograd::run(p, x, w, b, out)
+        } else {
+            direct(p, x, w, b, out)
+        }
     }
 
     /// The direct kernel: every convolution (the Winograd path's reference on this CPU).
@@ -338,6 +360,7 @@ mod avx2 {
     /// Where one block of an output row reads: a run of `len` input columns from column
     /// `first` (may be negative or run past the row: zeros there) for every input channel and
     /// (D, H) tap of the row, as offsets into either the input or `scratch`.
+    #[derive(Default)]
     struct BlockRows {
         /// `[c_in][tap_d][tap_h]` offsets of the runs.
         offsets: Vec<usize>,
@@ -345,10 +368,6 @@ mod avx2 {
     }
 
     impl BlockRows {
-        fn new() -> BlockRows {
-            BlockRows { offsets: Vec::new(), scratch: Vec::new() }
-        }
-
         /// The runs of output row `(n, zd, zh)`: the slice they are in and their offsets, each
         /// checked to have `len` values there.
         fn prepare<'a>(
@@ -412,14 +431,17 @@ mod avx2 {
     }
 
     /// Where the input rows of output row `(n, zd, zh)` start in `x`, in [`BlockRows`]' order
-    /// (`[c_in][tap_d][tap_h]`).
-    fn row_starts(p: &Plan<'_>, (n, zd, zh): (usize, usize, usize)) -> Vec<usize> {
+    /// (`[c_in][tap_d][tap_h]`), into `starts`.
+    fn row_starts(p: &Plan<'_>, (n, zd, zh): (usize, usize, usize), starts: &mut Vec<usize>) {
         let [_, _, xd, xh, xw] = p.x;
-        let (td, th) = (&p.taps_d[zd], &p.taps_h[zh]);
-        (0..p.cin)
-            .flat_map(|ci| td.iter().flat_map(move |&(_, id)| th.iter().map(move |&(_, ih)| (ci, id, ih))))
-            .map(|(ci, id, ih)| (((n * p.cin + ci) * xd + id) * xh + ih) * xw)
-            .collect()
+        starts.clear();
+        for ci in 0..p.cin {
+            for &(_, id) in &p.taps_d[zd] {
+                for &(_, ih) in &p.taps_h[zh] {
+                    starts.push((((n * p.cin + ci) * xd + id) * xh + ih) * xw);
+                }
+            }
+        }
     }
 
     /// For a block whose run leaves the input row (an edge block), per tap and per vector of
@@ -440,12 +462,6 @@ mod avx2 {
             }
         }
         masks
-    }
-
-    /// Offset of each (D, H) tap's weights in a channel's `kD kH kW` taps.
-    fn weight_taps(p: &Plan<'_>, zd: usize, zh: usize) -> Vec<usize> {
-        let (kh, kw) = (p.k[1], p.k[2]);
-        p.taps_d[zd].iter().flat_map(|&(a, _)| p.taps_h[zh].iter().map(move |&(b, _)| (a * kh + b) * kw)).collect()
     }
 
     /// A block of output columns of one row: its first column, the first input column it
@@ -490,11 +506,30 @@ mod avx2 {
     }
 
     /// Where each run's weights start in a packed channel block, in the order of
-    /// [`BlockRows`]' runs (`[c_in][tap_d][tap_h]`).
-    fn run_weights(p: &Plan<'_>, zd: usize, zh: usize, lanes: usize) -> Vec<usize> {
-        let kk = p.taps_per_channel();
-        let wtaps = weight_taps(p, zd, zh);
-        (0..p.cin).flat_map(|ci| wtaps.iter().map(move |&wt| (ci * kk + wt) * lanes)).collect()
+    /// [`BlockRows`]' runs (`[c_in][tap_d][tap_h]`), into `weights`.
+    fn run_weights(p: &Plan<'_>, zd: usize, zh: usize, lanes: usize, weights: &mut Vec<usize>) {
+        let (kk, kh, kw) = (p.taps_per_channel(), p.k[1], p.k[2]);
+        weights.clear();
+        for ci in 0..p.cin {
+            for &(a, _) in &p.taps_d[zd] {
+                for &(b, _) in &p.taps_h[zh] {
+                    weights.push((ci * kk + (a * kh + b) * kw) * lanes);
+                }
+            }
+        }
+    }
+
+    /// Each thread's per-row buffers, kept between rows and calls: allocated per output row
+    /// they were a third of a single-channel classifier's time (malloc's lock between threads).
+    #[derive(Default)]
+    struct RowScratch {
+        rows: BlockRows,
+        weights: Vec<usize>,
+        starts: Vec<usize>,
+    }
+
+    thread_local! {
+        static ROW_SCRATCH: std::cell::RefCell<RowScratch> = std::cell::RefCell::default();
     }
 
     /// What a tile of [`drive`] reads and where it writes: the block's runs and their weights
@@ -551,35 +586,39 @@ mod avx2 {
         let (packed, bias) = pack(p, w, b, lanes);
         let block_len = p.cin * kk * lanes;
         p.for_each_row(out, |n, zd, zh, dst| {
-            let mut rows = BlockRows::new();
-            let weights = run_weights(p, zd, zh, lanes);
-            let row_starts = if masked { row_starts(p, (n, zd, zh)) } else { Vec::new() };
-            for ((ColumnBlock { z0, first, run, taps }, masks), &partial) in blocks.iter().zip(&masks).zip(&partial) {
-                let (src, offsets, shift) = if masked {
-                    (x, &row_starts[..], *first)
-                } else {
-                    let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
-                    (src, offsets, 0)
-                };
-                for bc in 0..p.cout.div_ceil(lanes) {
-                    let t = Tile {
-                        src,
-                        offsets,
-                        shift,
-                        masks,
-                        partial,
-                        packed: &packed[bc * block_len..][..block_len],
-                        weights: &weights,
-                        taps,
-                        bias: &bias[bc * lanes..][..lanes],
-                        first_channel: bc * lanes,
-                        z0: *z0,
-                        in_step,
-                        out_step,
-                    };
-                    tile(&t, dst);
+            ROW_SCRATCH.with_borrow_mut(|scratch| {
+                let RowScratch { rows, weights, starts } = scratch;
+                run_weights(p, zd, zh, lanes, weights);
+                if masked {
+                    row_starts(p, (n, zd, zh), starts);
                 }
-            }
+                for ((ColumnBlock { z0, first, run, taps }, masks), &partial) in blocks.iter().zip(&masks).zip(&partial) {
+                    let (src, offsets, shift) = if masked {
+                        (x, &starts[..], *first)
+                    } else {
+                        let (src, offsets) = rows.prepare(p, x, (n, zd, zh), *first, *run);
+                        (src, offsets, 0)
+                    };
+                    for bc in 0..p.cout.div_ceil(lanes) {
+                        let t = Tile {
+                            src,
+                            offsets,
+                            shift,
+                            masks,
+                            partial,
+                            packed: &packed[bc * block_len..][..block_len],
+                            weights: &weights[..],
+                            taps,
+                            bias: &bias[bc * lanes..][..lanes],
+                            first_channel: bc * lanes,
+                            z0: *z0,
+                            in_step,
+                            out_step,
+                        };
+                        tile(&t, dst);
+                    }
+                }
+            });
         });
     }
 
@@ -1086,7 +1125,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if level() >= Level::Avx2 {
             out.push(("avx2 direct", run(&|y| avx2::direct(p, x, w, b, y))));
-            if winograd::computes(p) {
+            if winograd::computes(p.g, p.k) {
                 out.push(("avx2 winograd", run(&|y| winograd::run(p, x, w, b, y))));
             }
         }
@@ -1122,7 +1161,7 @@ mod tests {
         for (xs, ws, g) in cases {
             let ys = g.output_shape(xs, ws).unwrap();
             let p = Plan::new(&g, xs, ws, ys);
-            assert!(winograd::computes(&p), "{xs:?} {ws:?} {g:?}");
+            assert!(winograd::computes(p.g, p.k), "{xs:?} {ws:?} {g:?}");
             check(xs, ws, g);
             let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
             let b = lcg(3, ys[1]);
@@ -1162,7 +1201,8 @@ mod tests {
         let plan = |ws: [usize; 5], g: &Conv3dGeometry| {
             let xs = [1, ws[1], 6, 8, 10];
             let ys = g.output_shape(xs, ws).unwrap();
-            winograd::applies(&Plan::new(g, xs, ws, ys))
+            let p = Plan::new(g, xs, ws, ys);
+            winograd::applies(p.g, p.k, p.cin, p.cout)
         };
         assert!(plan([12, 12, 3, 3, 3], &geometry(1, 1, false, true)));
         assert!(plan([12, 24, 1, 3, 3], &geometry(1, 1, false, true)));
@@ -1174,7 +1214,51 @@ mod tests {
         assert!(!plan([12, 12, 1, 1, 1], &geometry(1, 0, false, true)), "1 x 1");
         let mut dilated = geometry(1, 2, false, true);
         dilated.dilations = [1, 2, 2];
-        assert!(!plan([12, 12, 1, 3, 3], &dilated), "dilated");
+        assert!(plan([36, 36, 1, 3, 3], &dilated), "dilated over (H, W), pads 2");
+        dilated.pads_begin = [2, 1, 2];
+        assert!(!plan([36, 36, 1, 3, 3], &dilated), "a pad that is not a multiple of the dilation");
+        let mut along_d = geometry(1, 2, false, true);
+        along_d.dilations = [2, 1, 1];
+        assert!(!plan([12, 12, 3, 3, 3], &along_d), "dilated along D");
+    }
+
+    /// Dilated Winograd (one undilated convolution over a mosaic of the input's phases)
+    /// against the definition and the direct kernel: the encoders' dilation 2 with pads 2,
+    /// dilation 3, a different one per axis, no pads (fewer outputs than inputs), unequal pads,
+    /// odd sizes (phases of different lengths), planes narrower than the dilation, depth taps,
+    /// batches.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2")]
+    fn dilated_winograd_matches_the_definition_and_the_direct_kernel() {
+        let dilated = |d: [usize; 3], begin: [usize; 3], end: [usize; 3]| Conv3dGeometry {
+            dilations: d,
+            pads_begin: begin,
+            pads_end: end,
+            ..geometry(1, 0, false, true)
+        };
+        for (xs, ws, g) in [
+            ([1, 16, 1, 21, 45], [8, 16, 1, 3, 3], dilated([1, 2, 2], [0, 2, 2], [0, 2, 2])),
+            ([1, 16, 1, 20, 44], [6, 16, 1, 3, 3], dilated([1, 2, 2], [0, 2, 2], [0, 2, 2])),
+            ([2, 9, 1, 17, 40], [7, 9, 1, 3, 3], dilated([1, 3, 3], [0, 3, 3], [0, 3, 3])),
+            ([1, 8, 1, 13, 37], [5, 8, 1, 3, 3], dilated([1, 2, 3], [0, 2, 3], [0, 2, 3])),
+            ([1, 8, 2, 9, 30], [5, 8, 2, 3, 3], dilated([1, 1, 2], [0, 1, 2], [1, 1, 2])),
+            ([1, 8, 1, 15, 38], [4, 8, 1, 3, 3], dilated([1, 2, 2], [0, 0, 0], [0, 0, 0])),
+            ([1, 8, 1, 11, 35], [9, 8, 1, 3, 3], dilated([1, 2, 2], [0, 4, 2], [0, 0, 3])),
+            ([1, 16, 1, 3, 2], [4, 16, 1, 3, 3], dilated([1, 4, 4], [0, 4, 4], [0, 4, 4])),
+            ([1, 6, 4, 9, 19], [6, 6, 3, 3, 3], dilated([1, 2, 2], [1, 2, 2], [1, 2, 2])),
+        ] {
+            let ys = g.output_shape(xs, ws).unwrap();
+            let p = Plan::new(&g, xs, ws, ys);
+            assert!(winograd::computes(p.g, p.k), "{xs:?} {ws:?} {g:?}");
+            check(xs, ws, g);
+            let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+            let b = lcg(3, ys[1]);
+            let out = paths(&p, &x, &w, &b);
+            let (direct, wino) = (&out[1].1, &out[2].1);
+            let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+        }
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! Winograd's minimal filtering F(2x2, 3x3) (Lavin and Gray, CVPR 2016) over (H, W) for the
 //! stride-1, 3 x 3 (x kD) convolutions, the taps along D summed directly: the 3D-Conv and
 //! hourglass 3 x 3 x 3 convolutions of the cost-volume aggregation (Table B1) and the
-//! encoders' 3 x 3 ones as depth-1 convolutions.
+//! encoders' 3 x 3 ones as depth-1 convolutions, their dilated last stage included
+//! ([`dilated`]).
 //!
 //! For a 4 x 4 input tile `d` and a 3 x 3 kernel slice `g`, the 2 x 2 outputs are
 //!
@@ -22,11 +23,12 @@
 //! the transformed input planes it reads are kept in a ring of `kD` slots, so each is computed
 //! once per task.
 
-use super::Plan;
+use super::{Conv3dGeometry, Plan};
 use crate::DisjointOut;
 use crate::parallel::for_each_task;
 use std::arch::x86_64::*;
 use std::cell::RefCell;
+use std::sync::Mutex;
 
 /// Output tiles per task along W: two vectors of eight (2 x 16 output columns).
 const TILES: usize = 16;
@@ -34,16 +36,20 @@ const TILES: usize = 16;
 /// broadcast weight use 15 of the 16 AVX2 registers.
 const OB: usize = 6;
 
-/// Whether [`run`] can compute this convolution: stride 1 and no dilation over (H, W), a 3 x 3
-/// kernel there, and no dilation along D (its taps are then consecutive input planes, which
-/// the ring of transformed planes relies on).
-pub(super) fn computes(p: &Plan<'_>) -> bool {
-    !p.g.transposed
-        && p.g.strides[1] == 1
-        && p.g.strides[2] == 1
-        && p.g.dilations == [1, 1, 1]
-        && p.k[1] == 3
-        && p.k[2] == 3
+/// Whether [`run`] can compute a convolution of geometry `g` and kernel size `k`: stride 1
+/// over (H, W), a 3 x 3 kernel there, no dilation along D (its taps are then consecutive input
+/// planes, which the ring of transformed planes relies on), and a dilation over (H, W) only
+/// with pads that are multiples of it (each phase of the input is then a convolution of its
+/// own with whole pads: [`dilated`]).
+pub(super) fn computes(g: &Conv3dGeometry, k: [usize; 3]) -> bool {
+    !g.transposed
+        && g.strides[1] == 1
+        && g.strides[2] == 1
+        && g.dilations[0] == 1
+        && g.pads_begin[1].is_multiple_of(g.dilations[1])
+        && g.pads_begin[2].is_multiple_of(g.dilations[2])
+        && k[1] == 3
+        && k[2] == 3
 }
 
 /// Whether it is the faster path: enough output channels to fill a register block (the
@@ -51,8 +57,8 @@ pub(super) fn computes(p: &Plan<'_>) -> bool {
 /// pairs: with fewer the transforms cost more than the multiplications saved (the encoders'
 /// 12-channel 2D convolutions ran 0.9x the direct kernel, their 24-channel ones 1.4x;
 /// `conv3d_probe`).
-pub(super) fn applies(p: &Plan<'_>) -> bool {
-    computes(p) && p.cout >= 4 && p.cin * p.k[0] >= 16
+pub(super) fn applies(g: &Conv3dGeometry, k: [usize; 3], cin: usize, cout: usize) -> bool {
+    computes(g, k) && cout >= 4 && cin * k[0] >= 16
 }
 
 /// `U = G g G^T` of every (output channel, input channel, D tap) as `[k_d][pos][block][c_in][6]`
@@ -80,14 +86,140 @@ fn transform_weights(p: &Plan<'_>, w: &[f32]) -> Vec<f32> {
 
 /// The convolution of `p` (one that it [`computes`]) on AVX2 + FMA.
 pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
-    let [batch, _, _, yh, yw] = p.y;
     let u = transform_weights(p, w);
+    if p.g.dilations == [1, 1, 1] { tiles(p, x, &u, b, out) } else { dilated(p, x, &u, b, out) }
+}
+
+/// An undilated convolution from its transformed weights `u`.
+fn tiles(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: &mut [f32]) {
+    let [batch, _, _, yh, yw] = p.y;
     let out = DisjointOut::new(out);
     let (tile_rows, chunks) = (yh.div_ceil(2), yw.div_ceil(2 * TILES));
     for_each_task(batch * tile_rows * chunks, |t| {
         let tile = (t / (tile_rows * chunks), t / chunks % tile_rows, t % chunks);
-        SCRATCH.with_borrow_mut(|scratch| task(p, x, &u, b, out, tile, scratch));
+        SCRATCH.with_borrow_mut(|scratch| task(p, x, u, b, out, tile, scratch));
     });
+}
+
+/// Where the phases of one axis lie in a mosaic: with dilation `d` the inputs `a, a + d, a +
+/// 2d, ...` (phase `a`) alone make outputs `a, a + d, ...`, by an undilated 3-tap convolution
+/// with pad `pads_begin / d`. The mosaic puts the `d` phases one after the other, each
+/// followed by the zeros its last outputs read and the next phase's leading pad, so that one
+/// undilated convolution over the mosaic computes every phase at once (whole tiles over the
+/// width where `d` narrow planes would each end in a mostly empty chunk).
+struct MosaicAxis {
+    /// Per phase: its first row in the mosaic, its input rows, its output rows.
+    phases: Vec<(usize, usize, usize)>,
+    pad: usize,
+    input: usize,
+    output: usize,
+}
+
+impl MosaicAxis {
+    fn new(input: usize, output: usize, d: usize, pad_begin: usize) -> MosaicAxis {
+        let pad = pad_begin / d;
+        let mut phases = Vec::with_capacity(d);
+        let mut start = 0;
+        for a in 0..d {
+            let (xi, yo) = (input.saturating_sub(a).div_ceil(d), output.saturating_sub(a).div_ceil(d));
+            phases.push((start, xi, yo));
+            // The next phase begins after this one's outputs and the zeros they read (up to
+            // row yo + 1 - pad), and its leading pad must not reach this one's inputs.
+            start += yo.max((yo + 2).saturating_sub(pad)).max(xi + pad);
+        }
+        let &(last, xi, yo) = phases.last().expect("a dilation is at least 1");
+        MosaicAxis { phases, pad, input: last + xi, output: last + yo }
+    }
+}
+
+/// A convolution dilated over (H, W): its input phases gathered into a [`MosaicAxis`] mosaic
+/// per axis, one undilated convolution over it, and its outputs scattered back.
+fn dilated(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: &mut [f32]) {
+    let [n, cin, xd, xh, xw] = p.x;
+    let [_, cout, yd, yh, yw] = p.y;
+    let (dh, dw) = (p.g.dilations[1], p.g.dilations[2]);
+    let (mh, mw) = (MosaicAxis::new(xh, yh, dh, p.g.pads_begin[1]), MosaicAxis::new(xw, yw, dw, p.g.pads_begin[2]));
+    let g = Conv3dGeometry {
+        dilations: [1; 3],
+        pads_begin: [p.g.pads_begin[0], mh.pad, mw.pad],
+        pads_end: [p.g.pads_end[0], 0, 0],
+        ..*p.g
+    };
+    let xs = [n, cin, xd, mh.input, mw.input];
+    let ys = [n, cout, yd, mh.output, mw.output];
+    let mosaic = Plan::new(&g, xs, [cout, cin, p.k[0], 3, 3], ys);
+    // Every mosaic input value outside the phases is a zero the convolution reads; every
+    // mosaic output value is written by `tiles`.
+    let mut xm = take_buffer(xs.iter().product());
+    let (plane_in, mosaic_in) = (xh * xw, mh.input * mw.input);
+    let planes = DisjointOut::new(&mut xm);
+    let cols = phase_columns(&mw, false);
+    for_each_task(n * cin * xd, |k| {
+        // SAFETY: task `k` alone writes mosaic plane `k`.
+        let dst = unsafe { planes.slice(k * mosaic_in, mosaic_in) };
+        let src = &x[k * plane_in..][..plane_in];
+        for (row, phase_row) in phase_rows(&mh, dh, false) {
+            let (s, d) = (&src[row * xw..][..xw], &mut dst[phase_row * mw.input..][..mw.input]);
+            for (c, &(start, len)) in cols.iter().enumerate() {
+                let s = s.get(c..).unwrap_or(&[]);
+                d[start..start + len].iter_mut().zip(s.iter().step_by(dw)).for_each(|(d, s)| *d = *s);
+            }
+        }
+    });
+    let mut ym = take_buffer(ys.iter().product());
+    tiles(&mosaic, &xm, u, b, &mut ym);
+    let (plane_out, mosaic_out) = (yh * yw, mh.output * mw.output);
+    let planes = DisjointOut::new(out);
+    let cols = phase_columns(&mw, true);
+    for_each_task(n * cout * yd, |k| {
+        // SAFETY: task `k` alone writes output plane `k`.
+        let dst = unsafe { planes.slice(k * plane_out, plane_out) };
+        let src = &ym[k * mosaic_out..][..mosaic_out];
+        for (row, phase_row) in phase_rows(&mh, dh, true) {
+            let (s, d) = (&src[phase_row * mw.output..][..mw.output], &mut dst[row * yw..][..yw]);
+            for (c, &(start, len)) in cols.iter().enumerate() {
+                let d = d.get_mut(c..).unwrap_or(&mut []);
+                d.iter_mut().step_by(dw).zip(&s[start..start + len]).for_each(|(d, s)| *d = *s);
+            }
+        }
+    });
+    give_back(xm);
+    give_back(ym);
+}
+
+/// Mosaic buffers kept between calls: a fresh megabyte per call, faulted in page by page,
+/// took a third of the dilated convolution's time.
+static BUFFERS: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+
+/// `len` zeros in a kept buffer (or a new one).
+fn take_buffer(len: usize) -> Vec<f32> {
+    let mut v = BUFFERS.lock().unwrap_or_else(|p| p.into_inner()).pop().unwrap_or_default();
+    v.clear();
+    v.resize(len, 0.0);
+    v
+}
+
+/// Keeps `v` for a later call (at most four: two calls at once).
+fn give_back(v: Vec<f32>) {
+    let mut kept = BUFFERS.lock().unwrap_or_else(|p| p.into_inner());
+    if kept.len() < 4 {
+        kept.push(v);
+    }
+}
+
+/// The rows of one plane's phases, inputs (`outputs` false) or outputs: (row of the original
+/// plane, row of the mosaic). Row phase `a` holds the original rows `a, a + d_H, ...`.
+fn phase_rows(mh: &MosaicAxis, dh: usize, outputs: bool) -> impl Iterator<Item = (usize, usize)> + '_ {
+    mh.phases
+        .iter()
+        .enumerate()
+        .flat_map(move |(a, &(start, xi, yo))| (0..if outputs { yo } else { xi }).map(move |i| (a + dh * i, start + i)))
+}
+
+/// Per column phase (the original columns `c, c + d_W, ...`), its first mosaic column and its
+/// input (`outputs` false) or output length.
+fn phase_columns(mw: &MosaicAxis, outputs: bool) -> Vec<(usize, usize)> {
+    mw.phases.iter().map(|&(start, xj, yj)| (start, if outputs { yj } else { xj })).collect()
 }
 
 /// Each thread's buffers, kept between calls (a few hundred kB at most: the ring of
