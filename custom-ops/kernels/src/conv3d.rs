@@ -1132,6 +1132,22 @@ mod tests {
         out
     }
 
+    /// A convolution the Winograd path computes: every path against the definition, and
+    /// Winograd against the direct kernel to a few ulps of the accumulated values.
+    #[cfg(target_arch = "x86_64")]
+    fn check_winograd(xs: [usize; 5], ws: [usize; 5], g: Conv3dGeometry) {
+        let ys = g.output_shape(xs, ws).unwrap();
+        let p = Plan::new(&g, xs, ws, ys);
+        assert!(winograd::computes(p.g, p.k), "{xs:?} {ws:?} {g:?}");
+        check(xs, ws, g);
+        let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+        let b = lcg(3, ys[1]);
+        let out = paths(&p, &x, &w, &b);
+        let (direct, wino) = (&out[1].1, &out[2].1);
+        let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+    }
+
     /// Winograd F(2x2, 3x3) against the definition and the direct kernel, on the geometries
     /// where its tiles meet an edge: odd heights and widths (half tiles), several and partial
     /// chunks of 16 tiles, pads 0 to 2 and unequal ones, a D stride, depth 1, batches, and
@@ -1159,16 +1175,7 @@ mod tests {
         (g.pads_begin, g.pads_end) = ([1, 0, 1], [0, 2, 0]);
         cases.push(([1, 4, 4, 9, 35], [9, 4, 3, 3, 3], g));
         for (xs, ws, g) in cases {
-            let ys = g.output_shape(xs, ws).unwrap();
-            let p = Plan::new(&g, xs, ws, ys);
-            assert!(winograd::computes(p.g, p.k), "{xs:?} {ws:?} {g:?}");
-            check(xs, ws, g);
-            let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
-            let b = lcg(3, ys[1]);
-            let out = paths(&p, &x, &w, &b);
-            let (direct, wino) = (&out[1].1, &out[2].1);
-            let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
-            assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+            check_winograd(xs, ws, g);
         }
     }
 
@@ -1248,16 +1255,7 @@ mod tests {
             ([1, 16, 1, 3, 2], [4, 16, 1, 3, 3], dilated([1, 4, 4], [0, 4, 4], [0, 4, 4])),
             ([1, 6, 4, 9, 19], [6, 6, 3, 3, 3], dilated([1, 2, 2], [1, 2, 2], [1, 2, 2])),
         ] {
-            let ys = g.output_shape(xs, ws).unwrap();
-            let p = Plan::new(&g, xs, ws, ys);
-            assert!(winograd::computes(p.g, p.k), "{xs:?} {ws:?} {g:?}");
-            check(xs, ws, g);
-            let (x, w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
-            let b = lcg(3, ys[1]);
-            let out = paths(&p, &x, &w, &b);
-            let (direct, wino) = (&out[1].1, &out[2].1);
-            let err = direct.iter().zip(wino).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
-            assert!(err <= 2e-6 * (ws[1] * ws[2]) as f32, "{xs:?} {ws:?}: Winograd vs direct {err}");
+            check_winograd(xs, ws, g);
         }
     }
 
