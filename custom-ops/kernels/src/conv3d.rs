@@ -1254,6 +1254,10 @@ mod tests {
             ([1, 8, 1, 11, 35], [9, 8, 1, 3, 3], dilated([1, 2, 2], [0, 4, 2], [0, 0, 3])),
             ([1, 16, 1, 3, 2], [4, 16, 1, 3, 3], dilated([1, 4, 4], [0, 4, 4], [0, 4, 4])),
             ([1, 6, 4, 9, 19], [6, 6, 3, 3, 3], dilated([1, 2, 2], [1, 2, 2], [1, 2, 2])),
+            // Pads after the input wider than the kernel's reach: outputs past the last input
+            // row (their reads reach past the phase), and pads over 2 (outputs of pads alone).
+            ([1, 8, 1, 10, 21], [5, 8, 1, 3, 3], dilated([1, 2, 2], [0, 2, 2], [0, 6, 5])),
+            ([1, 8, 1, 7, 9], [4, 8, 1, 3, 3], dilated([1, 2, 2], [0, 6, 6], [0, 8, 8])),
         ] {
             check_winograd(xs, ws, g);
         }

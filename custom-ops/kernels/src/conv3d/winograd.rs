@@ -123,12 +123,15 @@ impl MosaicAxis {
         for a in 0..d {
             let (xi, yo) = (input.saturating_sub(a).div_ceil(d), output.saturating_sub(a).div_ceil(d));
             phases.push((start, xi, yo));
-            // The next phase begins after this one's outputs and the zeros they read (up to
-            // row yo + 1 - pad), and its leading pad must not reach this one's inputs.
-            start += yo.max((yo + 2).saturating_sub(pad)).max(xi + pad);
+            // The next phase begins past the rows this one's outputs read (up to row yo + 1 -
+            // pad), and far enough that its leading pad reads none of this one's inputs. Two
+            // phases' outputs may then share a mosaic row: its window holds only zeros, which
+            // is right for both.
+            start += (yo + 2).saturating_sub(pad).max(xi + pad);
         }
-        let &(last, xi, yo) = phases.last().expect("a dilation is at least 1");
-        MosaicAxis { phases, pad, input: last + xi, output: last + yo }
+        let input = phases.iter().map(|&(start, xi, _)| start + xi).max().unwrap_or(0);
+        let output = phases.iter().map(|&(start, _, yo)| start + yo).max().unwrap_or(0);
+        MosaicAxis { phases, pad, input, output }
     }
 }
 
