@@ -2,9 +2,10 @@
 //! `ConvTranspose3d`, `Conv2d`, `tes_kernels::conv3d`): the 5-D ones by `tes convert` on every
 //! subgraph and on the fused graph; the 4-D ones by the runtime when it loads a graph: on
 //! tract all of them (its own 2D convolutions ran the encoders 2.5x slower than ONNX
-//! Runtime), on ONNX Runtime those the kernel runs by Winograd on the machine at hand
-//! ([`lower_convolutions_where`] with `Conv3dGeometry::runs_winograd`; ONNX Runtime's own are
-//! as fast as the direct kernel), so a package keeps them as ONNX wrote them.
+//! Runtime), on ONNX Runtime those the kernel runs by Winograd on the machine at hand, on
+//! large enough planes ([`lower_convolutions_where`] with `Conv3dGeometry::runs_winograd`;
+//! ONNX Runtime's own are as fast as the direct kernel), so a package keeps them as ONNX wrote
+//! them.
 //!
 //! The cost-volume aggregation of the network (Table B1: the 3D convolutions, the hourglasses'
 //! strided and transposed convolutions, the classifiers) is most of a frame, and ONNX Runtime
@@ -18,7 +19,7 @@
 
 use std::collections::{HashMap, HashSet};
 
-use crate::graph::{TES_DOMAIN_VERSION, is_standard_domain, node_reads};
+use crate::graph::{TES_DOMAIN_VERSION, is_standard_domain, node_reads, static_shape};
 use crate::weights::tensor_bytes;
 use tes_onnx as pb;
 
@@ -136,7 +137,8 @@ fn take_geometry(
     op: &tes_kernels::ConvOperator,
     attrs: &[pb::AttributeProto],
     w_dims: &[i64],
-    take: &impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5]) -> bool,
+    x_shape: Option<&[i64]>,
+    take: &impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5], Option<&[i64]>) -> bool,
 ) -> bool {
     let ints = |name: &str| attrs.iter().find(|a| a.name == name).map(|a| a.ints.clone());
     let Ok(g) = op.geometry(ints("strides"), ints("pads"), ints("output_padding"), ints("dilations"), None) else {
@@ -144,7 +146,7 @@ fn take_geometry(
     };
     let d: Vec<usize> = w_dims.iter().map(|&d| d.max(0) as usize).collect();
     let w = if d.len() == 4 { [d[0], d[1], 1, d[2], d[3]] } else { [d[0], d[1], d[2], d[3], d[4]] };
-    take(&g, w)
+    take(&g, w, x_shape)
 }
 
 /// A name not yet used in the graph.
@@ -182,15 +184,16 @@ pub fn lower_conv3d(model: &mut pb::ModelProto) -> Lowered {
 /// `Constant` nodes that only forwarded weights too); the model imports domain `tes` when a
 /// node was lowered.
 pub fn lower_convolutions(model: &mut pb::ModelProto, spatial: &[usize]) -> Lowered {
-    lower_convolutions_where(model, spatial, |_, _| true)
+    lower_convolutions_where(model, spatial, |_, _, _| true)
 }
 
-/// [`lower_convolutions`] of the nodes whose geometry and 5-D weight shape (a 2D
-/// convolution's as one of depth 1) `take` accepts.
+/// [`lower_convolutions`] of the nodes whose geometry, 5-D weight shape (a 2D convolution's as
+/// one of depth 1) and input shape (from the graph's value infos, `None` where they do not
+/// give it) `take` accepts.
 pub fn lower_convolutions_where(
     model: &mut pb::ModelProto,
     spatial: &[usize],
-    take: impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5]) -> bool,
+    take: impl Fn(&tes_kernels::Conv3dGeometry, [usize; 5], Option<&[i64]>) -> bool,
 ) -> Lowered {
     let mut done = Lowered::default();
     let Some(g) = model.graph.as_mut() else {
@@ -213,6 +216,13 @@ pub fn lower_convolutions_where(
         used.extend(n.output.iter().cloned());
         used.extend(n.input.iter().cloned());
     }
+    // Static shapes the graph states (value infos, inputs), for `take`.
+    let shapes: HashMap<String, Vec<i64>> = g
+        .value_info
+        .iter()
+        .chain(&g.input)
+        .filter_map(|v| static_shape(v).map(|(_, dims)| (v.name.clone(), dims)))
+        .collect();
     let mut new_inits = Vec::new();
     let mut replaced: Vec<(usize, pb::NodeProto)> = Vec::new();
     let mut removed: HashSet<usize> = HashSet::new();
@@ -245,7 +255,7 @@ pub fn lower_convolutions_where(
             let Some(mut attrs) = geometry_attributes(n, &w_dims[2..], transposed) else {
                 continue;
             };
-            if !take_geometry(op, &attrs, &w_dims, &take) {
+            if !take_geometry(op, &attrs, &w_dims, shapes.get(n.input[0].as_str()).map(Vec::as_slice), &take) {
                 continue;
             }
             let cout = if transposed { w_dims[1] } else { w_dims[0] } as usize;

@@ -57,6 +57,12 @@ impl Exec {
 }
 
 /// The compiled steps, in order.
+/// The smallest input plane (H x W) whose 2D convolutions the runtime hands from ONNX Runtime
+/// to the kernel's Winograd path: the MVSEC encoders' 66 x 87 gain (subgraph_00 46.8 -> 39.7
+/// ms), the demo's 18 x 24 lose (6.5 -> 8.7 ms: the kernel's per-call costs, MLAS's small-plane
+/// speed).
+const WINOGRAD_MIN_PLANE: i64 = 64 * 64;
+
 pub(crate) struct Plan {
     pub steps: Vec<Exec>,
 }
@@ -88,11 +94,14 @@ impl Plan {
                     bytes = tes_model::graph::encode_model(&proto);
                 }
             }
-            if ort_config.is_some() && std::env::var("TES_ORT_KEEP_2D").is_err() {
+            if ort_config.is_some() {
                 // The 2D convolutions the kernel runs by Winograd (the encoders' 24-84 channel
-                // ones) are faster there than ONNX Runtime's own (docs/runtime.md). After
-                // `expose`: a tensor that is a graph output is never fused away.
-                let lowered = tes_model::lower::lower_convolutions_where(&mut proto, &[2], |g, w| g.runs_winograd(w));
+                // ones) are faster there than ONNX Runtime's own on planes of 64 x 64 or more,
+                // slower on small ones (docs/runtime.md). After `expose`: a tensor that is a
+                // graph output is never fused away.
+                let lowered = tes_model::lower::lower_convolutions_where(&mut proto, &[2], |g, w, x| {
+                    g.runs_winograd(w) && x.is_some_and(|x| x.len() == 4 && x[2] * x[3] >= WINOGRAD_MIN_PLANE)
+                });
                 if lowered.convolutions > 0 {
                     bytes = tes_model::graph::encode_model(&proto);
                 }

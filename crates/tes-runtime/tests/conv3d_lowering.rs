@@ -293,7 +293,7 @@ fn the_convolutions_winograd_runs_lower_for_onnx_runtime() {
     let names = ["b1", "c1", "e1"];
     let original = graph_model("winograd_cases", nodes, inits, &X2, &names);
     let mut lowered = original.clone();
-    let done = tes_model::lower::lower_convolutions_where(&mut lowered, &[2], |g, w| g.runs_winograd(w));
+    let done = tes_model::lower::lower_convolutions_where(&mut lowered, &[2], |g, w, _| g.runs_winograd(w));
     let ops: Vec<&str> = lowered.graph.as_ref().unwrap().node.iter().map(|n| n.op_type.as_str()).collect();
     if tes_kernels::cpu::level() >= tes_kernels::cpu::Level::Avx2 {
         assert_eq!(done, Lowered { convolutions: 2, batch_norms: 1, relus: 1 });
