@@ -82,9 +82,10 @@ impl Plan {
             let bytes = pkg.read_verified(file)?;
             let mut proto = tes_model::graph::decode_model(&bytes).map_err(|e| unsupported(format!("{file}: {e}")))?;
             let mut bytes = bytes;
-            if fused && ort_config.is_none() {
+            if fused {
                 // The fused graph carries few shapes; the subgraphs' value infos give tract
-                // the static shapes it needs to fold shape-dependent `If`s.
+                // the static shapes it needs to fold shape-dependent `If`s, and the 2D
+                // lowering below its planes' sizes.
                 add_subgraph_value_infos(pkg, &mut proto)?;
             }
             if !expose.is_empty() {
