@@ -304,4 +304,12 @@ fn the_convolutions_winograd_runs_lower_for_onnx_runtime() {
     }
     let reference = run_ort_with(&original, &X2, &names);
     assert_same(&run_ort_with(&lowered, &X2, &names), &reference, "ONNX Runtime, Winograd's lowered");
+    // The input shapes the predicate is given: the graph input's, none where no value info
+    // states one (the runtime then keeps ONNX Runtime's node).
+    let seen = std::cell::RefCell::new(Vec::new());
+    tes_model::lower::lower_convolutions_where(&mut original.clone(), &[2], |_, _, x| {
+        seen.borrow_mut().push(x.map(<[i64]>::to_vec));
+        false
+    });
+    assert_eq!(seen.into_inner(), [Some(X2.to_vec()), None, None, None, None]);
 }
