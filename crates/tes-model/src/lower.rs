@@ -145,8 +145,7 @@ fn take_geometry(
         return false;
     };
     let d: Vec<usize> = w_dims.iter().map(|&d| d.max(0) as usize).collect();
-    let w = if d.len() == 4 { [d[0], d[1], 1, d[2], d[3]] } else { [d[0], d[1], d[2], d[3], d[4]] };
-    take(&g, w, x_shape)
+    take(&g, op.lift(&d, 1), x_shape)
 }
 
 /// A name not yet used in the graph.

@@ -56,13 +56,13 @@ impl Exec {
     }
 }
 
-/// The compiled steps, in order.
 /// The smallest input plane (H x W) whose 2D convolutions the runtime hands from ONNX Runtime
 /// to the kernel's Winograd path: the MVSEC encoders' 66 x 87 gain (subgraph_00 46.8 -> 39.7
 /// ms), the demo's 18 x 24 lose (6.5 -> 8.7 ms: the kernel's per-call costs, MLAS's small-plane
 /// speed).
 const WINOGRAD_MIN_PLANE: i64 = 64 * 64;
 
+/// The compiled steps, in order.
 pub(crate) struct Plan {
     pub steps: Vec<Exec>,
 }

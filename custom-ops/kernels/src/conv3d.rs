@@ -846,7 +846,7 @@ impl ConvOperator {
     }
 
     /// A shape of this operator's rank as the kernel's 5-D one (`Conv2d`: a depth of 1).
-    fn lift<T: Copy>(&self, shape: &[T], one: T) -> [T; 5] {
+    pub fn lift<T: Copy>(&self, shape: &[T], one: T) -> [T; 5] {
         if self.spatial == 2 {
             [shape[0], shape[1], one, shape[2], shape[3]]
         } else {
