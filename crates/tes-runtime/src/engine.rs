@@ -16,6 +16,8 @@ pub(crate) struct OrtConfig {
     pub intra_threads: usize,
     /// Register the `tes` custom-op domain (fused graphs).
     pub custom_ops: bool,
+    /// Profile each session into this directory ([`crate::ModelOptions::ort_profile`]).
+    pub profile: Option<std::path::PathBuf>,
 }
 
 /// One graph on ONNX Runtime. `Session::run` needs `&mut`, so sessions live in a pool: a run
@@ -47,6 +49,10 @@ pub(crate) fn build_session(config: &OrtConfig, bytes: &[u8], label: &str) -> Re
     // the shared arena as they live and die. Peak RSS of an MVSEC stream: 328 -> 192 MiB, same speed.
     let b = b.with_env_allocators().map_err(|e| ort_err(ctx())(e.into()))?;
     let mut b = b.with_memory_pattern(false).map_err(|e| ort_err(ctx())(e.into()))?;
+    if let Some(dir) = &config.profile {
+        // ONNX Runtime appends the time and `.json` to this prefix.
+        b = b.with_profiling(dir.join(label)).map_err(|e| ort_err(ctx())(e.into()))?;
+    }
     if config.custom_ops {
         tes_ops_ort::commit_with_operators(b, |b| b.commit_from_memory(bytes)).map_err(ort_err(ctx()))
     } else {

@@ -81,11 +81,22 @@ pub struct ModelOptions {
     pub trace: bool,
     /// Defaults of the streams this model creates.
     pub stream: StreamOptions,
+    /// ONNX Runtime only: write each session's per-node profile (ONNX Runtime's own JSON trace)
+    /// into this directory, as `<graph>_<time>.json`, when the session closes (the model is
+    /// dropped). For finding where a frame's time goes; `scripts/ort_profile.py` sums it up.
+    pub ort_profile: Option<PathBuf>,
 }
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        ModelOptions { mode: Mode::Split, intra_threads: 2, ort_library: None, trace: false, stream: StreamOptions::default() }
+        ModelOptions {
+            mode: Mode::Split,
+            intra_threads: 2,
+            ort_library: None,
+            trace: false,
+            stream: StreamOptions::default(),
+            ort_profile: None,
+        }
     }
 }
 
@@ -194,7 +205,7 @@ impl Model {
             Backend::Ort => Some(crate::ort_env::environment(options.ort_library.as_deref())?),
             Backend::Tract => None,
         }
-        .map(|env| (env, intra));
+        .map(|env| (env, intra, options.ort_profile.clone()));
         let expose = if options.trace { named_intermediates(&m.config) } else { &[] };
         let plan = Plan::compile(pkg, options.mode, ort_config, expose)?;
         let pool = rayon::ThreadPoolBuilder::new()

@@ -69,12 +69,12 @@ pub(crate) struct Plan {
 
 impl Plan {
     /// Compiles the package's plan (`split`) or its fused graph (`fused`): on ONNX Runtime with
-    /// `ort_config = (environment, intra-op threads)`, else on tract. Every tensor of `expose` that a
+    /// `ort_config = (environment, intra-op threads, profile directory)`, else on tract. Every tensor of `expose` that a
     /// graph produces becomes one of its outputs (for traces).
     pub fn compile(
         pkg: &Package,
         mode: Mode,
-        ort_config: Option<(ort::environment::Environment, usize)>,
+        ort_config: Option<(ort::environment::Environment, usize, Option<std::path::PathBuf>)>,
         expose: &[&str],
     ) -> Result<Plan> {
         let m = &pkg.manifest;
@@ -112,8 +112,8 @@ impl Plan {
             // gets its ops.
             let tes_ops = proto.opset_import.iter().any(|o| o.domain == "tes");
             Ok(match &ort_config {
-                Some((env, threads)) => Graph::Ort(OrtGraph::new(
-                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops: tes_ops },
+                Some((env, threads, profile)) => Graph::Ort(OrtGraph::new(
+                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops: tes_ops, profile: profile.clone() },
                     bytes,
                     file.to_string(),
                 )?),

@@ -53,7 +53,7 @@ pub fn tensor_types_by_running(model: &pb::ModelProto, ort_library: Option<&Path
         inputs.push((vi.name.clone(), zeros.into()));
     }
     let bytes = tes_model::graph::encode_model(&model);
-    let config = OrtConfig { env, intra_threads: 1, custom_ops: true };
+    let config = OrtConfig { env, intra_threads: 1, custom_ops: true, profile: None };
     let mut session = build_session(&config, &bytes, "the graph (finding its tensors' shapes)")?;
     let outputs = session.run(inputs).map_err(ort_err("running the graph to find its tensors' shapes"))?;
     let mut types = HashMap::new();

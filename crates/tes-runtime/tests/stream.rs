@@ -239,3 +239,37 @@ fn modified_subgraph_is_refused_by_checksum() {
     let e = Model::load(&dir, Backend::Tract, &common::options(Mode::Split)).err().expect("refused");
     assert!(matches!(e, RuntimeError::Package(tes_model::PackageError::Checksum { .. })), "{e}");
 }
+
+/// `ModelOptions::ort_profile`: each ONNX Runtime session writes its per-node profile into the
+/// directory when the model is dropped, one file per subgraph, with every run and its nodes.
+#[test]
+fn ort_profile_writes_each_sessions_runs() {
+    let dir = std::env::temp_dir().join(format!("tes-ort-profile-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let opts = tes_runtime::ModelOptions { ort_profile: Some(dir.clone()), ..common::options(Mode::Split) };
+    let m = Model::load(common::package(), Backend::Ort, &opts).unwrap();
+    let f = inputs(3, 2);
+    run_stream(&m, &f);
+    drop(m);
+    let pkg = tes_model::Package::load(common::package()).unwrap();
+    let graphs: Vec<String> = pkg
+        .manifest
+        .plan
+        .iter()
+        .filter_map(|s| match s {
+            tes_model::Step::Subgraph { file, .. } => Some(file.clone()),
+            _ => None,
+        })
+        .collect();
+    let files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), graphs.len(), "{files:?}");
+    for g in &graphs {
+        let file = files.iter().find(|p| p.file_name().unwrap().to_string_lossy().starts_with(g.as_str())).expect(g);
+        let events: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(file).unwrap()).unwrap();
+        let runs = events.iter().filter(|e| e["name"] == "model_run").count();
+        assert_eq!(runs, f.len(), "{g}: one profiled run per frame");
+        assert!(events.iter().any(|e| e["cat"] == "Node"), "{g}: node events");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1217,7 +1217,20 @@ mod tests {
         assert!(!plan([1, 12, 3, 3, 3], &geometry(1, 1, false, true)), "one output channel");
         assert!(!plan([12, 12, 1, 3, 3], &geometry(1, 1, false, true)), "12 (input channel, D tap) pairs");
         assert!(!plan([12, 5, 3, 3, 3], &geometry(1, 1, false, true)), "15 pairs");
-        assert!(!plan([12, 12, 3, 3, 3], &geometry(2, 1, false, true)), "strided");
+        assert!(!plan([12, 12, 3, 3, 3], &geometry(2, 1, false, true)), "stride 2 over 3 taps: phases of 1 tap");
+        let hourglass = |transposed| Conv3dGeometry { strides: [3; 3], ..geometry(1, 2, transposed, true) };
+        let taken = |xs: [usize; 5], ws: [usize; 5], g: &Conv3dGeometry| {
+            let p = Plan::new(g, xs, ws, g.output_shape(xs, ws).unwrap());
+            winograd::applies(p.g, p.k, p.cin, p.cout)
+        };
+        assert!(taken([1, 12, 12, 66, 87], [24, 12, 7, 7, 7], &hourglass(false)), "the hourglasses' 7^3 / 3");
+        assert!(taken([1, 24, 4, 22, 29], [24, 12, 7, 7, 7], &hourglass(true)), "and its transposed one");
+        let mut wide_pad = hourglass(true);
+        wide_pad.pads_begin = [2, 5, 2];
+        assert!(!taken([1, 24, 4, 22, 29], [24, 12, 7, 7, 7], &wide_pad), "a transposed pad past the phases' taps");
+        let mut dilated_strided = hourglass(false);
+        dilated_strided.dilations = [1, 2, 2];
+        assert!(!taken([1, 12, 12, 66, 87], [24, 12, 7, 7, 7], &dilated_strided), "strided and dilated");
         assert!(!plan([12, 12, 1, 1, 1], &geometry(1, 0, false, true)), "1 x 1");
         let mut dilated = geometry(1, 2, false, true);
         dilated.dilations = [1, 2, 2];
@@ -1258,6 +1271,78 @@ mod tests {
             // row (their reads reach past the phase), and pads over 2 (outputs of pads alone).
             ([1, 8, 1, 10, 21], [5, 8, 1, 3, 3], dilated([1, 2, 2], [0, 2, 2], [0, 6, 5])),
             ([1, 8, 1, 7, 9], [4, 8, 1, 3, 3], dilated([1, 2, 2], [0, 6, 6], [0, 8, 8])),
+        ] {
+            check_winograd(xs, ws, g);
+        }
+    }
+
+    /// The Winograd paths keep transformed weights between calls: weights changed in place
+    /// (same buffer, same length) and the same weights under other pads are computed afresh,
+    /// never served from the kept transforms.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2")]
+    fn kept_weight_transforms_follow_the_weights() {
+        let hourglass = Conv3dGeometry { strides: [3; 3], ..geometry(1, 2, false, false) };
+        for (xs, ws, g) in [
+            ([1, 6, 4, 9, 21], [5, 6, 3, 3, 3], geometry(1, 1, false, false)),
+            ([1, 5, 8, 13, 40], [6, 5, 7, 7, 7], hourglass),
+            ([1, 6, 3, 5, 14], [6, 5, 7, 7, 7], Conv3dGeometry { transposed: true, ..hourglass }),
+        ] {
+            let (x, mut w) = (lcg(1, xs.iter().product()), lcg(2, ws.iter().product()));
+            let ys = g.output_shape(xs, ws).unwrap();
+            let b = lcg(3, ys[1]);
+            let tol = 1e-5 * (ws[1] * ws[2] * ws[3] * ws[4]) as f32;
+            let close = |y: &[f32], want: &[f32], what: &str| {
+                let err = y.iter().zip(want).map(|(a, e)| (a - e).abs()).fold(0.0, f32::max);
+                assert!(err <= tol, "{what} {g:?}: {err}");
+            };
+            let mut y = vec![0.0; ys.iter().product()];
+            for round in 0..3 {
+                conv3d(&x, xs, &w, ws, &b, &g, &mut y).unwrap();
+                close(&y, &reference(&x, xs, &w, ws, &b, &g), &format!("round {round}"));
+                // The next round: the same buffer with one weight and then all of them changed.
+                match round {
+                    0 => w[ws[1] * ws[2] * ws[3] * ws[4] + 4] += 0.75,
+                    1 => w.iter_mut().for_each(|v| *v *= -0.5),
+                    _ => {}
+                }
+            }
+            // The same weights with other pads (for the polyphase ones, other taps per phase).
+            let other = Conv3dGeometry { pads_begin: [1; 3], pads_end: [1; 3], ..g };
+            let ys = other.output_shape(xs, ws).unwrap();
+            let mut y = vec![0.0; ys.iter().product()];
+            conv3d(&x, xs, &w, ws, &b, &other, &mut y).unwrap();
+            close(&y, &reference(&x, xs, &w, ws, &b, &other), "other pads");
+        }
+    }
+
+    /// Polyphase Winograd (a strided or transposed convolution as stride-1 F(2, 2) / F(2, 3)
+    /// convolutions of its phases) against the definition and the direct kernel: the
+    /// hourglasses' 7^3 / 3 pair with pads 2, a stride per axis with kernels of 5 (phases of 3
+    /// and 2 taps), unequal pads, pads wider than the stride, transposed output padding, a
+    /// transposed stride 1 (one phase), outputs narrower than a chunk and wider than one, a D
+    /// stride of 1 under an (H, W) stride, batches.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2")]
+    fn polyphase_winograd_matches_the_definition_and_the_direct_kernel() {
+        let with = |s: [usize; 3], begin: [usize; 3], end: [usize; 3], op: [usize; 3], transposed: bool| Conv3dGeometry {
+            strides: s,
+            pads_begin: begin,
+            pads_end: end,
+            output_padding: op,
+            ..geometry(1, 0, transposed, true)
+        };
+        for (xs, ws, g) in [
+            // The hourglasses' down and up convolutions, small.
+            ([1, 5, 8, 13, 40], [6, 5, 7, 7, 7], with([3; 3], [2; 3], [2; 3], [0; 3], false)),
+            ([1, 6, 3, 5, 14], [6, 5, 7, 7, 7], with([3; 3], [2; 3], [2; 3], [0; 3], true)),
+            ([2, 4, 6, 11, 75], [7, 4, 3, 5, 5], with([1, 2, 2], [1, 2, 2], [1, 2, 1], [0; 3], false)),
+            ([1, 4, 5, 17, 23], [5, 4, 3, 7, 5], with([1, 3, 2], [1, 0, 3], [1, 4, 0], [0; 3], false)),
+            ([1, 6, 3, 6, 20], [6, 3, 3, 5, 4], with([2, 2, 2], [1, 2, 1], [1, 2, 1], [1, 1, 0], true)),
+            ([2, 6, 2, 5, 37], [6, 4, 3, 7, 8], with([1, 3, 3], [1, 2, 3], [1, 2, 1], [0, 2, 1], true)),
+            ([1, 4, 4, 6, 9], [4, 5, 3, 3, 3], with([1; 3], [1; 3], [1; 3], [0; 3], true)),
         ] {
             check_winograd(xs, ws, g);
         }

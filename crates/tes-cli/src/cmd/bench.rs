@@ -54,6 +54,11 @@ pub struct BenchArgs {
     /// the repository's .venv or of python3, then the system library path)
     #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
+    /// Also write ONNX Runtime's per-node profile of every session into DIR/ort-split and
+    /// DIR/ort-fused (its JSON traces; `scripts/ort_profile.py DIR/ort-split` sums them up per
+    /// operator and node). The `tes` kernels appear as the custom nodes they run in.
+    #[arg(long, value_name = "DIR")]
+    pub ort_profile: Option<PathBuf>,
 }
 
 /// (VmHWM, VmRSS) in MiB from /proc/self/status.
@@ -112,7 +117,15 @@ fn inputs(model: &Model, n: usize) -> Vec<(ArrayD<f32>, ArrayD<f32>)> {
 }
 
 fn bench_one(args: &BenchArgs, backend: Backend, mode: Mode, ort_library: Option<PathBuf>) -> Result<serde_json::Value> {
-    let opts = ModelOptions { mode, intra_threads: args.threads.max(1), ort_library, ..Default::default() };
+    let ort_profile = match (&args.ort_profile, backend) {
+        (Some(dir), Backend::Ort) => {
+            let dir = dir.join(format!("ort-{}", mode.name()));
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            Some(dir)
+        }
+        _ => None,
+    };
+    let opts = ModelOptions { mode, intra_threads: args.threads.max(1), ort_library, ort_profile, ..Default::default() };
     let t0 = std::time::Instant::now();
     let model = Model::load(&args.package, backend, &opts).with_context(|| format!("loading {}", args.package.display()))?;
     let load_ms = ms(t0.elapsed());

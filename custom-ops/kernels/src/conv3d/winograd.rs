@@ -28,7 +28,7 @@ use crate::DisjointOut;
 use crate::parallel::for_each_task;
 use std::arch::x86_64::*;
 use std::cell::RefCell;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 /// Output tiles per task along W: two vectors of eight (2 x 16 output columns).
 const TILES: usize = 16;
@@ -36,46 +36,56 @@ const TILES: usize = 16;
 /// broadcast weight use 15 of the 16 AVX2 registers.
 const OB: usize = 6;
 
-/// Whether [`run`] can compute a convolution of geometry `g` and kernel size `k`: stride 1
-/// over (H, W), a 3 x 3 kernel there, no dilation along D (its taps are then consecutive input
-/// planes, which the ring of transformed planes relies on), and a dilation over (H, W) only
-/// with pads that are multiples of it (each phase of the input is then a convolution of its
-/// own with whole pads: [`dilated`]).
+/// Whether [`run`] can compute a convolution of geometry `g` and kernel size `k`: no dilation
+/// along D (its taps are then consecutive input planes, which the ring of transformed planes
+/// relies on), and over (H, W) either stride 1 with a 3 x 3 kernel, dilated or not (with pads
+/// that are multiples of the dilation: each phase of the input is then a convolution of its own
+/// with whole pads, [`dilated`]), or a stride or a transposition whose phases all have 2 or 3
+/// taps per axis ([`polyphase`]).
 pub(super) fn computes(g: &Conv3dGeometry, k: [usize; 3]) -> bool {
-    !g.transposed
+    let stride_one = !g.transposed
         && g.strides[1] == 1
         && g.strides[2] == 1
-        && g.dilations[0] == 1
         && g.pads_begin[1].is_multiple_of(g.dilations[1])
         && g.pads_begin[2].is_multiple_of(g.dilations[2])
         && k[1] == 3
-        && k[2] == 3
+        && k[2] == 3;
+    g.dilations[0] == 1 && (stride_one || polyphase_axes(g, k).is_some())
 }
 
 /// Whether it is the faster path: enough output channels to fill a register block (the
 /// single-channel classifiers stay direct) and a sum over at least 16 (input channel, D tap)
 /// pairs: with fewer the transforms cost more than the multiplications saved (the encoders'
 /// 12-channel 2D convolutions ran 0.9x the direct kernel, their 24-channel ones 1.4x;
-/// `conv3d_probe`).
+/// `conv3d_probe`). The hourglasses' 7^3 stride-3 convolutions and their transposed ones
+/// (12-24 channels, 7 D taps) are well past both.
 pub(super) fn applies(g: &Conv3dGeometry, k: [usize; 3], cin: usize, cout: usize) -> bool {
     computes(g, k) && cout >= 4 && cin * k[0] >= 16
 }
 
-/// `U = G g G^T` of every (output channel, input channel, D tap) as `[k_d][pos][block][c_in][6]`
-/// (`pos` = 4 row + column of the 4 x 4 tile; zeros past `C_out` in the last block).
-fn transform_weights(p: &Plan<'_>, w: &[f32]) -> Vec<f32> {
-    let (kd, cin, blocks) = (p.k[0], p.cin, p.cout.div_ceil(OB));
-    let g_rows = |g0: f32, g1: f32, g2: f32| [g0, 0.5 * (g0 + g1 + g2), 0.5 * (g0 - g1 + g2), g2];
-    let mut u = vec![0.0f32; kd * 16 * blocks * cin * OB];
-    for co in 0..p.cout {
+/// `G g`, one axis of the weight transform: F(2, 3) (`G` above) maps 3 taps to 4 values,
+/// F(2, 2) (`G = [1 0; 1 1; 0 1]`) 2 taps to 3.
+fn weight_axis(taps: usize, g: [f32; 3]) -> [f32; 4] {
+    if taps == 3 { [g[0], 0.5 * (g[0] + g[1] + g[2]), 0.5 * (g[0] - g[1] + g[2]), g[2]] } else { [g[0], g[0] + g[1], g[1], 0.0] }
+}
+
+/// `U = G_H g G_W^T` of every (output channel, input channel, D tap) as
+/// `[k_d][pos][block][c_in][OB]` (`pos` = (tw + 1) row + column of the transformed tile; zeros
+/// past `C_out` in the last block); `tap(co, ci, a, i, j)` is the weight of D tap `a`, tap
+/// `(i, j)` of the (th x tw) kernel slice.
+fn transform_weights(kd: usize, cin: usize, cout: usize, (th, tw): (usize, usize), tap: impl Fn(usize, usize, usize, usize, usize) -> f32) -> Vec<f32> {
+    let (blocks, positions) = (cout.div_ceil(OB), (th + 1) * (tw + 1));
+    let mut u = vec![0.0f32; kd * positions * blocks * cin * OB];
+    for co in 0..cout {
         for ci in 0..cin {
             for a in 0..kd {
-                let g = |i: usize, j: usize| p.weight(w, co, ci, (a * 3 + i) * 3 + j);
-                // G g (4 x 3), then (G g) G^T (4 x 4).
-                let gg: [[f32; 4]; 3] = std::array::from_fn(|j| g_rows(g(0, j), g(1, j), g(2, j)));
-                for i in 0..4 {
-                    for (j, v) in g_rows(gg[0][i], gg[1][i], gg[2][i]).into_iter().enumerate() {
-                        u[(((a * 16 + i * 4 + j) * blocks + co / OB) * cin + ci) * OB + co % OB] = v;
+                let g = |i: usize, j: usize| if i < th && j < tw { tap(co, ci, a, i, j) } else { 0.0 };
+                // G_H g ((th + 1) x tw), then (G_H g) G_W^T.
+                let gg: [[f32; 4]; 3] = std::array::from_fn(|j| weight_axis(th, [g(0, j), g(1, j), g(2, j)]));
+                for (i, ((&g0, &g1), &g2)) in gg[0].iter().zip(&gg[1]).zip(&gg[2]).enumerate().take(th + 1) {
+                    for (j, v) in weight_axis(tw, [g0, g1, g2]).into_iter().take(tw + 1).enumerate() {
+                        let pos = i * (tw + 1) + j;
+                        u[(((a * positions + pos) * blocks + co / OB) * cin + ci) * OB + co % OB] = v;
                     }
                 }
             }
@@ -86,19 +96,316 @@ fn transform_weights(p: &Plan<'_>, w: &[f32]) -> Vec<f32> {
 
 /// The convolution of `p` (one that it [`computes`]) on AVX2 + FMA.
 pub(super) fn run(p: &Plan<'_>, x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
-    let u = transform_weights(p, w);
-    if p.g.dilations == [1, 1, 1] { tiles(p, x, &u, b, out) } else { dilated(p, x, &u, b, out) }
+    if let Some(axes) = polyphase_axes(p.g, p.k) {
+        return polyphase(p, &axes, x, w, b, out);
+    }
+    let u = kept_transform(p, w, || vec![transform_weights(p.k[0], p.cin, p.cout, (3, 3), |co, ci, a, i, j| p.weight(w, co, ci, (a * 3 + i) * 3 + j))]);
+    if p.g.dilations == [1, 1, 1] { tiles(p, x, &u[0], b, out) } else { dilated(p, x, &u[0], b, out) }
 }
 
-/// An undilated convolution from its transformed weights `u`.
+/// A convolution's transformed weights, kept between calls: a network's weights are the same
+/// every frame, and transforming them again took ~4 % of an MVSEC frame (perf).
+struct KeptTransform {
+    /// The call's weights (pointer and length, to find the entry), geometry and shapes.
+    key: (usize, usize, Conv3dGeometry, [usize; 3], usize, usize),
+    /// The weights' bits, compared whole: a hit is exact, whatever reuses the memory.
+    weights: Vec<u32>,
+    transformed: Arc<Vec<Vec<f32>>>,
+}
+
+static KEPT: Mutex<Vec<KeptTransform>> = Mutex::new(Vec::new());
+/// At most this many values kept (weights and transforms), ~128 MB: the authors' DSEC network
+/// needs about a fifth of it.
+const KEPT_VALUES: usize = 32 << 20;
+
+/// The transformed weights of `p` and `w`: kept ones where the same weights were transformed
+/// before, else `make()`'s, then kept (the oldest dropped past [`KEPT_VALUES`]).
+fn kept_transform(p: &Plan<'_>, w: &[f32], make: impl FnOnce() -> Vec<Vec<f32>>) -> Arc<Vec<Vec<f32>>> {
+    let key = (w.as_ptr() as usize, w.len(), *p.g, p.k, p.cin, p.cout);
+    let same = |k: &KeptTransform| k.key == key && k.weights.iter().zip(w).all(|(a, b)| *a == b.to_bits());
+    if let Some(k) = KEPT.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|k| same(k)) {
+        return Arc::clone(&k.transformed);
+    }
+    let transformed = Arc::new(make());
+    let entry = KeptTransform { key, weights: w.iter().map(|v| v.to_bits()).collect(), transformed: Arc::clone(&transformed) };
+    let size = |k: &KeptTransform| k.weights.len() + k.transformed.iter().map(Vec::len).sum::<usize>();
+    let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
+    kept.retain(|k| k.key != key);
+    let mut total = kept.iter().map(size).sum::<usize>() + size(&entry);
+    while total > KEPT_VALUES && !kept.is_empty() {
+        total -= size(&kept.remove(0));
+    }
+    if total <= KEPT_VALUES {
+        kept.push(entry);
+    }
+    transformed
+}
+
+/// An undilated 3 x 3 convolution from its transformed weights `u`.
 fn tiles(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: &mut [f32]) {
-    let [batch, _, _, yh, yw] = p.y;
+    let job = Job { p, x, u, b, kind: (3, 3), place: Placement::dense(p) };
+    let n = job.tasks();
     let out = DisjointOut::new(out);
-    let (tile_rows, chunks) = (yh.div_ceil(2), yw.div_ceil(2 * TILES));
-    for_each_task(batch * tile_rows * chunks, |t| {
+    for_each_task(n, |t| SCRATCH.with_borrow_mut(|scratch| job.task(t, out, scratch)));
+}
+
+/// Where a convolution's outputs go: output `(oy, ox)` of a plane to row `oy step[0] +
+/// offset[0]`, column `ox step[1] + offset[1]` of planes of `plane` = (rows, columns).
+#[derive(Clone, Copy)]
+struct Placement {
+    plane: [usize; 2],
+    step: [usize; 2],
+    offset: [usize; 2],
+}
+
+impl Placement {
+    fn dense(p: &Plan<'_>) -> Placement {
+        Placement { plane: [p.y[3], p.y[4]], step: [1, 1], offset: [0, 0] }
+    }
+}
+
+/// One stride-1 convolution by F(2 x 2, th x tw) tiles: plan `p` (its D taps, sizes and
+/// (H, W) pads), input `x`, transformed weights `u` of kind `(th, tw)`, bias `b`.
+struct Job<'a> {
+    p: &'a Plan<'a>,
+    x: &'a [f32],
+    u: &'a [f32],
+    b: &'a [f32],
+    kind: (usize, usize),
+    place: Placement,
+}
+
+impl Job<'_> {
+    /// Its tasks: rows of 2 x 2 tiles, 16 tiles wide, per batch item.
+    fn tasks(&self) -> usize {
+        self.p.y[0] * self.p.y[3].div_ceil(2) * self.p.y[4].div_ceil(2 * TILES)
+    }
+
+    fn task(&self, t: usize, out: DisjointOut, scratch: &mut Scratch) {
+        let (tile_rows, chunks) = (self.p.y[3].div_ceil(2), self.p.y[4].div_ceil(2 * TILES));
         let tile = (t / (tile_rows * chunks), t / chunks % tile_rows, t % chunks);
-        SCRATCH.with_borrow_mut(|scratch| task(p, x, u, b, out, tile, scratch));
+        match self.kind {
+            (3, 3) => task::<3, 3>(self, out, tile, scratch),
+            (3, 2) => task::<3, 2>(self, out, tile, scratch),
+            (2, 3) => task::<2, 3>(self, out, tile, scratch),
+            _ => task::<2, 2>(self, out, tile, scratch),
+        }
+    }
+}
+
+/// One axis of a strided or transposed convolution split into its phases (the polyphase
+/// decomposition), each a stride-1 convolution of 2 or 3 taps that F(2, 2) or F(2, 3) runs.
+///
+/// Stride `s`, kernel `k`, pad `p`. A convolution's output `z` reads `x[s z - p + kk]`; the taps
+/// `kk = r + s b` of residue `r` read `X_r[z + b]` with `X_r[j] = x[s j + r - p]`: phase `r` is
+/// the stride-1 convolution of the gathered `X_r` with those taps, and the output is the sum of
+/// the phases. A transposed convolution's output `o = s q + r` gathers `x[i] w[kk]` for
+/// `s i - p + kk = o`: the taps `kk = k0 + s a` with `k0 = (r + p) mod s`, from `x[q + c - a]`
+/// with `c = (r + p) div s`; phase `r` is the stride-1 convolution of `x` itself with those
+/// taps reversed and pad `t - 1 - c`, and writes the outputs `r, r + s, ...`.
+#[derive(Debug, Clone, Copy)]
+struct AxisPhase {
+    /// Its taps, 2 or 3.
+    taps: usize,
+    /// The kernel index of its tap `b` is `first + b step`.
+    first: usize,
+    step: isize,
+    /// The zero padding before its (stride-1) input.
+    pad: usize,
+    /// Convolution: the first gathered input is `x[offset]`; transposed: its first output is
+    /// `offset`.
+    offset: isize,
+    /// Its outputs along the axis.
+    outputs: usize,
+}
+
+/// The phases of (H, W) where [`polyphase`] computes the convolution: a stride over 1 or a
+/// transposition, no dilation, and 2 or 3 taps in every phase.
+fn polyphase_axes(g: &Conv3dGeometry, k: [usize; 3]) -> Option<[Vec<AxisPhase>; 2]> {
+    if g.dilations != [1, 1, 1] || !(g.transposed || g.strides[1] > 1 || g.strides[2] > 1) {
+        return None;
+    }
+    let axis = |a: usize| -> Option<Vec<AxisPhase>> {
+        let (s, k, p) = (g.strides[a], k[a], g.pads_begin[a]);
+        let taps = |first: usize| k.checked_sub(first).map(|n| n.div_ceil(s)).filter(|t| (2..=3).contains(t));
+        (0..s)
+            .map(|r| {
+                if g.transposed {
+                    let k0 = (r + p) % s;
+                    let taps = taps(k0)?;
+                    let pad = (taps - 1).checked_sub((r + p) / s)?;
+                    Some(AxisPhase { taps, first: k0 + s * (taps - 1), step: -(s as isize), pad, offset: r as isize, outputs: 0 })
+                } else {
+                    Some(AxisPhase { taps: taps(r)?, first: r, step: s as isize, pad: 0, offset: r as isize - p as isize, outputs: 0 })
+                }
+            })
+            .collect()
+    };
+    Some([axis(1)?, axis(2)?])
+}
+
+/// A strided or transposed convolution (the hourglasses' 7^3 stride-3 pair, Table B1) as
+/// stride-1 Winograd convolutions of its (H, W) phases ([`AxisPhase`]), the D taps summed
+/// directly as for every convolution here: 175 multiplications per output and channel pair
+/// where the direct sum has 343.
+///
+/// A convolution's phases read gathered copies of the input and add up: those of one kind
+/// (taps along H and W) share their tiles, so they run as one convolution whose input
+/// channels are theirs side by side (4 convolutions for the 9 phases of 7 x 7 / 3), and the
+/// kinds' outputs add up in kept buffers. A transposed convolution's phases read the input
+/// itself and each write their own outputs.
+fn polyphase(p: &Plan<'_>, axes: &[Vec<AxisPhase>; 2], x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
+    let [n, cin, xd, xh, xw] = p.x;
+    let [_, cout, yd, yh, yw] = p.y;
+    let transposed = p.g.transposed;
+    // The phases' outputs along each axis.
+    let axes: [Vec<AxisPhase>; 2] = std::array::from_fn(|a| {
+        let (s, y) = (p.g.strides[1 + a], [yh, yw][a]);
+        let outputs = |ph: &AxisPhase| if transposed { y.saturating_sub(ph.offset as usize).div_ceil(s) } else { y };
+        axes[a].iter().map(|ph| AxisPhase { outputs: outputs(ph), ..*ph }).collect()
     });
+    let phases = axes[0].iter().flat_map(|&h| axes[1].iter().map(move |&v| (h, v))).filter(|(h, v)| h.outputs > 0 && v.outputs > 0);
+    // The convolutions to run: one per phase (transposed), one per kind of phases (else).
+    let mut groups: Vec<Vec<(AxisPhase, AxisPhase)>> = Vec::new();
+    for ph in phases {
+        match groups.iter_mut().find(|g| !transposed && (g[0].0.taps, g[0].1.taps) == (ph.0.taps, ph.1.taps)) {
+            Some(g) => g.push(ph),
+            None => groups.push(vec![ph]),
+        }
+    }
+    // D as in the convolution, (H, W) stride 1 with each phase's pads.
+    let geometries: Vec<Conv3dGeometry> = groups
+        .iter()
+        .map(|g| Conv3dGeometry {
+            strides: [p.g.strides[0], 1, 1],
+            pads_begin: [p.g.pads_begin[0], g[0].0.pad, g[0].1.pad],
+            pads_end: [p.g.pads_end[0], 0, 0],
+            output_padding: [p.g.output_padding[0], 0, 0],
+            relu: p.g.relu && transposed,
+            ..*p.g
+        })
+        .collect();
+    // A convolution's gathered inputs `[N, phases C_in, D, rows, columns]` per kind, and where
+    // each begins in `gathered`.
+    let gathered_plane = |g: &[(AxisPhase, AxisPhase)]| [g[0].0.outputs + g[0].0.taps - 1, g[0].1.outputs + g[0].1.taps - 1];
+    let mut starts = Vec::with_capacity(groups.len());
+    let mut total = 0;
+    for g in &groups {
+        starts.push(total);
+        if !transposed {
+            let [rows, cols] = gathered_plane(g);
+            total += n * g.len() * cin * xd * rows * cols;
+        }
+    }
+    // Written whole below, zeros included: no zeroing pass first.
+    let mut gathered = take_buffer_to_overwrite(total);
+    if !transposed {
+        let planes: Vec<usize> = groups.iter().map(|g| n * g.len() * cin * xd).collect();
+        let dst = DisjointOut::new(&mut gathered);
+        let (sh, sw) = (p.g.strides[1] as isize, p.g.strides[2] as isize);
+        for_each_task(planes.iter().sum(), |mut t| {
+            let mut k = 0;
+            while t >= planes[k] {
+                t -= planes[k];
+                k += 1;
+            }
+            let (g, [rows, cols]) = (&groups[k], gathered_plane(&groups[k]));
+            // Plane `t` = ((batch, phase C_in + channel), depth) of kind `k`.
+            let (nn, ch, d) = (t / (g.len() * cin * xd), t / xd % (g.len() * cin), t % xd);
+            let (h, v) = g[ch / cin];
+            // SAFETY: task `t` alone writes plane `t` of kind `k`.
+            let dst = unsafe { dst.slice(starts[k] + t * rows * cols, rows * cols) };
+            let src = &x[((nn * cin + ch % cin) * xd + d) * xh * xw..][..xh * xw];
+            for (j, row) in dst.chunks_exact_mut(cols).enumerate() {
+                row.fill(0.0);
+                let i = sh * j as isize + h.offset;
+                if !(0..xh as isize).contains(&i) {
+                    continue;
+                }
+                // Columns `sw jj + offset` from the first `jj` inside the row.
+                let skip = if v.offset < 0 { (-v.offset + sw - 1) / sw } else { 0 };
+                let first = (sw * skip + v.offset) as usize;
+                let src = src[i as usize * xw..][..xw].get(first..).unwrap_or(&[]);
+                row.iter_mut().skip(skip as usize).zip(src.iter().step_by(sw as usize)).for_each(|(d, s)| *d = *s);
+            }
+        });
+    }
+    let plans: Vec<Plan<'_>> = groups
+        .iter()
+        .zip(&geometries)
+        .map(|(g, geometry)| {
+            let (h, v) = g[0];
+            let c = g.len() * cin;
+            let xs = if transposed { p.x } else { [n, c, xd, gathered_plane(g)[0], gathered_plane(g)[1]] };
+            let ws = if transposed { [c, cout, p.k[0], h.taps, v.taps] } else { [cout, c, p.k[0], h.taps, v.taps] };
+            Plan::new(geometry, xs, ws, [n, cout, yd, h.outputs, v.outputs])
+        })
+        .collect();
+    // The weights, transformed on every thread (one alone took a tenth of the call), once.
+    let (kh, kw) = (p.k[1], p.k[2]);
+    let us = kept_transform(p, w, || {
+        let transformed = Mutex::new(vec![Vec::new(); groups.len()]);
+        for_each_task(groups.len(), |k| {
+            let g = &groups[k];
+            let u = transform_weights(p.k[0], g.len() * cin, cout, (g[0].0.taps, g[0].1.taps), |co, ch, a, i, j| {
+                let (h, v) = g[ch / cin];
+                let (ti, tj) = ((h.first as isize + i as isize * h.step) as usize, (v.first as isize + j as isize * v.step) as usize);
+                p.weight(w, co, ch % cin, (a * kh + ti) * kw + tj)
+            });
+            transformed.lock().unwrap_or_else(|p| p.into_inner())[k] = u;
+        });
+        transformed.into_inner().unwrap_or_else(|p| p.into_inner())
+    });
+    // A convolution's kinds add up: each into its own kept buffer (every value written by its
+    // tasks), the bias and ReLU at the sum.
+    let plane_out = n * cout * yd * yh * yw;
+    let mut partial = take_buffer_to_overwrite(if transposed { 0 } else { groups.len() * plane_out });
+    let zeros = vec![0.0f32; cout];
+    let jobs: Vec<Job<'_>> = groups
+        .iter()
+        .enumerate()
+        .map(|(k, g)| Job {
+            p: &plans[k],
+            x: if transposed { x } else { &gathered[starts[k]..] },
+            u: &us[k],
+            b: if transposed { b } else { &zeros },
+            kind: (g[0].0.taps, g[0].1.taps),
+            place: if transposed {
+                let (h, v) = g[0];
+                Placement { plane: [yh, yw], step: [p.g.strides[1], p.g.strides[2]], offset: [h.offset as usize, v.offset as usize] }
+            } else {
+                Placement::dense(&plans[k])
+            },
+        })
+        .collect();
+    let counts: Vec<usize> = jobs.iter().map(Job::tasks).collect();
+    let targets: Vec<DisjointOut> =
+        if transposed { vec![DisjointOut::new(out); jobs.len()] } else { partial.chunks_exact_mut(plane_out).map(DisjointOut::new).collect() };
+    for_each_task(counts.iter().sum(), |mut t| {
+        let mut k = 0;
+        while t >= counts[k] {
+            t -= counts[k];
+            k += 1;
+        }
+        SCRATCH.with_borrow_mut(|scratch| jobs[k].task(t, targets[k], scratch));
+    });
+    if !transposed {
+        let dst = DisjointOut::new(out);
+        let plane = yd * yh * yw;
+        for_each_task(n * cout, |t| {
+            // SAFETY: task `t` alone writes output plane `t` (batch item, channel).
+            let dst = unsafe { dst.slice(t * plane, plane) };
+            dst.fill(b[t % cout]);
+            for part in partial.chunks_exact(plane_out) {
+                dst.iter_mut().zip(&part[t * plane..][..plane]).for_each(|(d, v)| *d += v);
+            }
+            if p.g.relu {
+                dst.iter_mut().for_each(|d| *d = d.max(0.0));
+            }
+        });
+    }
+    give_back(gathered);
+    give_back(partial);
 }
 
 /// Where the phases of one axis lie in a mosaic: with dilation `d` the inputs `a, a + d, a +
@@ -202,6 +509,14 @@ fn take_buffer(len: usize) -> Vec<f32> {
     v
 }
 
+/// `len` values in a kept buffer (or a new one), whatever an earlier call left there: for
+/// buffers the caller writes whole.
+fn take_buffer_to_overwrite(len: usize) -> Vec<f32> {
+    let mut v = BUFFERS.lock().unwrap_or_else(|p| p.into_inner()).pop().unwrap_or_default();
+    v.resize(len, 0.0);
+    v
+}
+
 /// Keeps `v` for a later call (at most four: two calls at once).
 fn give_back(v: Vec<f32>) {
     let mut kept = BUFFERS.lock().unwrap_or_else(|p| p.into_inner());
@@ -239,26 +554,21 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::default();
 }
 
-/// One task: batch item `n`, row `ty` of tiles, chunk `chunk` of 16 tiles, every output depth.
-fn task(
-    p: &Plan<'_>,
-    x: &[f32],
-    u: &[f32],
-    b: &[f32],
-    out: DisjointOut,
-    (n, ty, chunk): (usize, usize, usize),
-    scratch: &mut Scratch,
-) {
+/// One task of `job`: batch item `n`, row `ty` of tiles, chunk `chunk` of 16 tiles, every
+/// output depth; F(2 x 2, TH x TW).
+fn task<const TH: usize, const TW: usize>(job: &Job<'_>, out: DisjointOut, (n, ty, chunk): (usize, usize, usize), scratch: &mut Scratch) {
+    let p = job.p;
     let blocks = p.cout.div_ceil(OB);
-    let plane = 16 * p.cin * TILES;
+    let positions = (TH + 1) * (TW + 1);
+    let plane = positions * p.cin * TILES;
     let kd = p.k[0];
     let Scratch { ring, held, m, slots } = scratch;
     // Every value of a ring slot and of `m` is written before it is read: no zeroing.
     if ring.len() < kd * plane {
         ring.resize(kd * plane, 0.0);
     }
-    if m.len() < 16 * blocks * OB * TILES {
-        m.resize(16 * blocks * OB * TILES, 0.0);
+    if m.len() < positions * blocks * OB * TILES {
+        m.resize(positions * blocks * OB * TILES, 0.0);
     }
     held.clear();
     held.resize(kd, usize::MAX);
@@ -269,71 +579,112 @@ fn task(
             let s = id % kd;
             if held[s] != id {
                 // SAFETY: AVX2 and FMA are present (the caller's `level`).
-                unsafe { transform_input(p, x, (n, id, ty, chunk), &mut ring[s * plane..][..plane]) };
+                unsafe { transform_input::<TH, TW>(p, job.x, (n, id, ty, chunk), &mut ring[s * plane..][..plane]) };
                 held[s] = id;
             }
             slots.push((k, s));
         }
-        // SAFETY: as above; `ring` holds `kD` planes of `16 C_in TILES` values, `u`
-        // `kD 16 blocks C_in OB`, `m` `16 blocks OB TILES`, and every `(k, s)` is below `kD`.
-        unsafe { multiply(u, ring, slots, p.cin, blocks, m) };
-        // SAFETY: as above; this task alone writes rows `2 ty, 2 ty + 1` of columns
-        // `32 chunk ..` of output depth `zd` (every channel).
-        unsafe { transform_output(p, m, b, out, (n, zd, ty, chunk)) };
+        // SAFETY: as above; `ring` holds `kD` planes of `positions C_in TILES` values, `u`
+        // `kD positions blocks C_in OB`, `m` `positions blocks OB TILES`, and every `(k, s)`
+        // is below `kD`.
+        unsafe { multiply(job.u, ring, slots, p.cin, blocks, positions, m) };
+        // SAFETY: as above; this task alone writes rows `2 ty, 2 ty + 1` of columns `32 chunk
+        // ..` of output depth `zd` (every channel), wherever `job.place` puts them.
+        unsafe { transform_output::<TH, TW>(job, m, out, (n, zd, ty, chunk)) };
     }
 }
 
-/// `V = B^T d B` of the tiles of row `ty`, chunk `chunk`, input plane `(n, id)`, every input
-/// channel, into `v` as `[pos][c_in][TILES]`; zeros outside the input.
+/// `B^T d` along one axis: F(2, 3) reads 4 values (`B^T` above), F(2, 2) 3 (`B^T = [1 -1 0;
+/// 0 1 0; 0 -1 1]`).
+#[inline]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn transform_input(p: &Plan<'_>, x: &[f32], (n, id, ty, chunk): (usize, usize, usize, usize), v: &mut [f32]) {
+fn input_axis<const T: usize>(d: [__m256; 4]) -> [__m256; 4] {
+    if T == 3 {
+        [_mm256_sub_ps(d[0], d[2]), _mm256_add_ps(d[1], d[2]), _mm256_sub_ps(d[2], d[1]), _mm256_sub_ps(d[1], d[3])]
+    } else {
+        [_mm256_sub_ps(d[0], d[1]), d[1], _mm256_sub_ps(d[2], d[1]), d[3]]
+    }
+}
+
+/// `A^T m` along one axis: F(2, 3) (`A^T` above) and F(2, 2) (`A^T = [1 1 0; 0 1 1]`).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn output_axis<const T: usize>(m: [__m256; 4]) -> [__m256; 2] {
+    if T == 3 {
+        [_mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]), _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3])]
+    } else {
+        [_mm256_add_ps(m[0], m[1]), _mm256_add_ps(m[1], m[2])]
+    }
+}
+
+/// `V = B_H^T d B_W` of the tiles of row `ty`, chunk `chunk`, input plane `(n, id)`, every
+/// input channel, into `v` as `[pos][c_in][TILES]`; zeros outside the input.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn transform_input<const TH: usize, const TW: usize>(
+    p: &Plan<'_>,
+    x: &[f32],
+    (n, id, ty, chunk): (usize, usize, usize, usize),
+    v: &mut [f32],
+) {
     let [_, cin, xd, xh, xw] = p.x;
     let row0 = (2 * ty) as isize - p.g.pads_begin[1] as isize;
     let col0 = (2 * chunk * TILES) as isize - p.g.pads_begin[2] as isize;
-    // The input columns of the chunk's tiles: 2 per tile plus the last tile's two more.
+    // The input columns of the chunk's tiles: 2 per tile plus the last tile's two more (one
+    // more for F(2, 2), read and unused).
     const RUN: usize = 2 * TILES + 2;
     let (lo, hi) = (col0.max(0) as usize, ((col0 + RUN as isize).max(0) as usize).min(xw));
-    let mut run = [0.0f32; RUN];
+    // Where the run crosses an edge of its row (the edge chunks, and every chunk of a plane
+    // narrower than the run), the vectors are loaded masked to the row's columns: zeros
+    // outside, as the pads are. Copying such runs, zero-filled, into a buffer first spent a
+    // third of the hourglasses' polyphase convolutions in memset and memmove.
+    let inside = hi - lo == RUN;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let (first, end) = (_mm256_set1_epi32((lo as isize - col0) as i32 - 1), _mm256_set1_epi32((hi as isize - col0) as i32));
+    let mask = |at: usize| {
+        let column = _mm256_add_epi32(lane, _mm256_set1_epi32(at as i32));
+        _mm256_and_si256(_mm256_cmpgt_epi32(column, first), _mm256_cmpgt_epi32(end, column))
+    };
+    let masks = [mask(0), mask(8), mask(2), mask(10), mask(16), mask(24), mask(18), mask(26)];
     for c in 0..cin {
         let plane = ((n * cin + c) * xd + id) * xh;
-        // t[i][k][half]: the column transform (d B) of input row i of the tiles.
+        // t[i][k][half]: the column transform (d B_W) of input row i of the tiles.
         let mut t = [[[_mm256_setzero_ps(); 2]; 4]; 4];
-        for (i, ti) in t.iter_mut().enumerate() {
+        for (i, ti) in t.iter_mut().enumerate().take(TH + 1) {
             let r = row0 + i as isize;
             if !(0..xh as isize).contains(&r) || lo >= hi {
                 continue;
             }
-            let start = (plane + r as usize) * xw;
-            let q = if hi - lo == RUN {
-                // Inside the row: read it in place (`lo = col0`, RUN values from there).
-                x[start + lo..start + hi].as_ptr()
-            } else {
-                run.fill(0.0);
-                run[(lo as isize - col0) as usize..][..hi - lo].copy_from_slice(&x[start + lo..start + hi]);
-                run.as_ptr()
-            };
+            // Column `col0` of the row; outside the row (and `x`) where the run crosses an
+            // edge: only the masked lanes inside are read there.
+            let q = x.as_ptr().wrapping_offset(((plane + r as usize) * xw) as isize + col0);
             for (half, h) in [0usize, 16].into_iter().enumerate() {
-                // SAFETY: the four loads end at `16 + 10 + 8 = 34 = RUN` values from `q`.
-                let (a, b, a2, b2) = unsafe {
-                    (_mm256_loadu_ps(q.add(h)), _mm256_loadu_ps(q.add(h + 8)), _mm256_loadu_ps(q.add(h + 2)), _mm256_loadu_ps(q.add(h + 10)))
+                let load = |k: usize, at: usize| {
+                    if inside {
+                        // SAFETY: the run's RUN values from `q` are inside the row, and the
+                        // four loads end at `16 + 10 + 8 = 34 = RUN`.
+                        unsafe { _mm256_loadu_ps(q.wrapping_add(at)) }
+                    } else {
+                        // SAFETY: the mask keeps the lanes of columns inside the row.
+                        unsafe { _mm256_maskload_ps(q.wrapping_add(at), masks[4 * half + k]) }
+                    }
                 };
-                // Even and odd columns apart: tile j's four columns are even[j], odd[j],
-                // even[j + 1], odd[j + 1].
+                let (a, b, a2, b2) = (load(0, h), load(1, h + 8), load(2, h + 2), load(3, h + 10));
+                // Even and odd columns apart: tile j's columns are even[j], odd[j], even[j +
+                // 1] (and odd[j + 1]).
                 let ((d0, d1), (d2, d3)) = (even_odd(a, b), even_odd(a2, b2));
-                ti[0][half] = _mm256_sub_ps(d0, d2);
-                ti[1][half] = _mm256_add_ps(d1, d2);
-                ti[2][half] = _mm256_sub_ps(d2, d1);
-                ti[3][half] = _mm256_sub_ps(d1, d3);
+                for (k, value) in input_axis::<TW>([d0, d1, d2, d3]).into_iter().enumerate() {
+                    ti[k][half] = value;
+                }
             }
         }
-        let [t0, t1, t2, t3] = t;
-        for k in 0..4 {
+        // The row transform reads `t` across its first index: by index.
+        #[allow(clippy::needless_range_loop)]
+        for k in 0..=TW {
             for half in 0..2 {
-                let (t0, t1, t2, t3) = (t0[k][half], t1[k][half], t2[k][half], t3[k][half]);
-                let rows = [_mm256_sub_ps(t0, t2), _mm256_add_ps(t1, t2), _mm256_sub_ps(t2, t1), _mm256_sub_ps(t1, t3)];
-                for (a, value) in rows.into_iter().enumerate() {
-                    let at = (((a * 4 + k) * cin + c) * TILES) + 8 * half;
-                    // SAFETY: `at + 8 <= 16 C_in TILES = v.len()`.
+                let rows = input_axis::<TH>([t[0][k][half], t[1][k][half], t[2][k][half], t[3][k][half]]);
+                for (a, value) in rows.into_iter().enumerate().take(TH + 1) {
+                    let at = (((a * (TW + 1) + k) * cin + c) * TILES) + 8 * half;
+                    // SAFETY: `at + 8 <= positions C_in TILES = v.len()`.
                     unsafe { _mm256_storeu_ps(v.as_mut_ptr().add(at), value) };
                 }
             }
@@ -349,20 +700,20 @@ fn even_odd(a: __m256, b: __m256) -> (__m256, __m256) {
     (order(_mm256_shuffle_ps::<0x88>(a, b)), order(_mm256_shuffle_ps::<0xDD>(a, b)))
 }
 
-/// `M[pos] = sum over (D tap, c_in) of U[pos] V[pos]` for the 16 tile positions, into `m` as
-/// `[pos][c_out (padded to blocks)][TILES]`. `slots`: (D tap, ring slot of its plane).
+/// `M[pos] = sum over (D tap, c_in) of U[pos] V[pos]` for the `positions` tile positions, into
+/// `m` as `[pos][c_out (padded to blocks)][TILES]`. `slots`: (D tap, ring slot of its plane).
 #[target_feature(enable = "avx2,fma")]
-unsafe fn multiply(u: &[f32], ring: &[f32], slots: &[(usize, usize)], cin: usize, blocks: usize, m: &mut [f32]) {
-    let plane = 16 * cin * TILES;
-    debug_assert!(m.len() >= 16 * blocks * OB * TILES);
-    for pos in 0..16 {
+unsafe fn multiply(u: &[f32], ring: &[f32], slots: &[(usize, usize)], cin: usize, blocks: usize, positions: usize, m: &mut [f32]) {
+    let plane = positions * cin * TILES;
+    debug_assert!(m.len() >= positions * blocks * OB * TILES);
+    for pos in 0..positions {
         for ob in 0..blocks {
             let mut acc = [[_mm256_setzero_ps(); 2]; OB];
             for &(k, s) in slots {
                 // `s < kD`: the plane's `C_in TILES` values of `pos` are in `ring`; the block's
                 // `C_in OB` weights of (k, pos) are in `u`.
                 let v = ring[s * plane + pos * cin * TILES..][..cin * TILES].as_ptr();
-                let w = u[((k * 16 + pos) * blocks + ob) * cin * OB..][..cin * OB].as_ptr();
+                let w = u[((k * positions + pos) * blocks + ob) * cin * OB..][..cin * OB].as_ptr();
                 for c in 0..cin {
                     // SAFETY: `c TILES + 16 <= C_in TILES` values from `v`.
                     let (v0, v1) = unsafe { (_mm256_loadu_ps(v.add(c * TILES)), _mm256_loadu_ps(v.add(c * TILES + 8))) };
@@ -376,7 +727,7 @@ unsafe fn multiply(u: &[f32], ring: &[f32], slots: &[(usize, usize)], cin: usize
             }
             for (r, acc) in acc.iter().enumerate() {
                 let at = (pos * blocks * OB + ob * OB + r) * TILES;
-                // SAFETY: `at + 16 <= 16 blocks OB TILES`.
+                // SAFETY: `at + 16 <= positions blocks OB TILES`.
                 unsafe {
                     _mm256_storeu_ps(m.as_mut_ptr().add(at), acc[0]);
                     _mm256_storeu_ps(m.as_mut_ptr().add(at + 8), acc[1]);
@@ -386,38 +737,46 @@ unsafe fn multiply(u: &[f32], ring: &[f32], slots: &[(usize, usize)], cin: usize
     }
 }
 
-/// `Y = A^T M A` plus the bias (and ReLU) of every output channel, written to output rows
-/// `2 ty` and `2 ty + 1` (where inside) of depth `zd`, the chunk's columns (where inside).
+/// `Y = A_H^T M A_W` plus the bias (and ReLU) of every output channel: outputs rows `2 ty` and
+/// `2 ty + 1` (where inside) of depth `zd`, the chunk's columns (where inside), written where
+/// `job.place` puts them.
 #[target_feature(enable = "avx2,fma")]
-unsafe fn transform_output(p: &Plan<'_>, m: &[f32], b: &[f32], out: DisjointOut, (n, zd, ty, chunk): (usize, usize, usize, usize)) {
+unsafe fn transform_output<const TH: usize, const TW: usize>(
+    job: &Job<'_>,
+    m: &[f32],
+    out: DisjointOut,
+    (n, zd, ty, chunk): (usize, usize, usize, usize),
+) {
+    let p = job.p;
     let [_, cout, yd, yh, yw] = p.y;
+    let Placement { plane: [ph, pw], step: [sy, sx], offset: [oy0, ox0] } = job.place;
     let blocks = cout.div_ceil(OB);
     let zero = _mm256_setzero_ps();
-    for (co, &bias) in b.iter().enumerate().take(cout) {
+    for (co, &bias) in job.b.iter().enumerate().take(cout) {
         let bias = _mm256_set1_ps(bias);
         for half in 0..2 {
             let col = 2 * (chunk * TILES + 8 * half);
             if col >= yw {
                 break;
             }
-            // s[a][j] = (M A)[a][j] per tile row a, then Y = A^T s.
+            // s[a][j] = (M A_W)[a][j] per tile row a, then Y = A_H^T s.
             let mut s = [[zero; 2]; 4];
-            for (a, sa) in s.iter_mut().enumerate() {
-                // SAFETY: `(pos blocks OB + co) TILES + 8 half + 8 <= m.len()` for pos < 16.
-                let mv = |j: usize| unsafe { _mm256_loadu_ps(m.as_ptr().add(((4 * a + j) * blocks * OB + co) * TILES + 8 * half)) };
-                let (m0, m1, m2, m3) = (mv(0), mv(1), mv(2), mv(3));
-                *sa = [_mm256_add_ps(_mm256_add_ps(m0, m1), m2), _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3)];
+            for (a, sa) in s.iter_mut().enumerate().take(TH + 1) {
+                let mv = |j: usize| {
+                    if j > TW {
+                        return zero;
+                    }
+                    // SAFETY: `(pos blocks OB + co) TILES + 8 half + 8 <= m.len()` for every pos.
+                    unsafe { _mm256_loadu_ps(m.as_ptr().add(((a * (TW + 1) + j) * blocks * OB + co) * TILES + 8 * half)) }
+                };
+                *sa = output_axis::<TW>([mv(0), mv(1), mv(2), mv(3)]);
             }
             for (rr, oy) in [2 * ty, 2 * ty + 1].into_iter().enumerate() {
                 if oy >= yh {
                     break;
                 }
                 let y = |j: usize| {
-                    let v = if rr == 0 {
-                        _mm256_add_ps(_mm256_add_ps(s[0][j], s[1][j]), s[2][j])
-                    } else {
-                        _mm256_sub_ps(_mm256_sub_ps(s[1][j], s[2][j]), s[3][j])
-                    };
+                    let v = output_axis::<TH>([s[0][j], s[1][j], s[2][j], s[3][j]])[rr];
                     let v = _mm256_add_ps(v, bias);
                     if p.g.relu { _mm256_max_ps(v, zero) } else { v }
                 };
@@ -426,23 +785,41 @@ unsafe fn transform_output(p: &Plan<'_>, m: &[f32], b: &[f32], out: DisjointOut,
                 let (lo, hi) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
                 let (first, second) = (_mm256_permute2f128_ps::<0x20>(lo, hi), _mm256_permute2f128_ps::<0x31>(lo, hi));
                 let count = 16.min(yw - col);
-                let at = (((n * cout + co) * yd + zd) * yh + oy) * yw + col;
-                // SAFETY: this task alone writes these values (see `run`).
-                let dst = unsafe { out.slice(at, count) };
-                if count == 16 {
-                    // SAFETY: 16 values into a 16-value slice.
+                let at = (((n * cout + co) * yd + zd) * ph + oy * sy + oy0) * pw + col * sx + ox0;
+                if sx == 1 {
+                    // SAFETY: this task alone writes these values (see `task`).
+                    let dst = unsafe { out.slice(at, count) };
+                    if count == 16 {
+                        // SAFETY: 16 values into a 16-value slice.
+                        unsafe {
+                            _mm256_storeu_ps(dst.as_mut_ptr(), first);
+                            _mm256_storeu_ps(dst.as_mut_ptr().add(8), second);
+                        }
+                        continue;
+                    }
+                    // The chunk's last columns: masked stores (a copy of `count` values
+                    // through memmove was a tenth of the polyphase convolutions' time).
+                    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+                    let keep = |from: usize| _mm256_cmpgt_epi32(_mm256_set1_epi32(count as i32 - from as i32), lanes);
+                    // SAFETY: the masks keep lanes below `count`, inside `dst`.
                     unsafe {
-                        _mm256_storeu_ps(dst.as_mut_ptr(), first);
-                        _mm256_storeu_ps(dst.as_mut_ptr().add(8), second);
+                        _mm256_maskstore_ps(dst.as_mut_ptr(), keep(0), first);
+                        _mm256_maskstore_ps(dst.as_mut_ptr().wrapping_add(8), keep(8), second);
                     }
                 } else {
+                    // A phase of a transposed convolution: every `sx`-th column, the others
+                    // the other phases' (each value is one task's).
                     let mut row = [0.0f32; 16];
                     // SAFETY: 16 values into a 16-value array.
                     unsafe {
                         _mm256_storeu_ps(row.as_mut_ptr(), first);
                         _mm256_storeu_ps(row.as_mut_ptr().add(8), second);
                     }
-                    dst.copy_from_slice(&row[..count]);
+                    let dst = out.strided_ptr(at, sx, count, 1);
+                    for (i, &v) in row[..count].iter().enumerate() {
+                        // SAFETY: in the buffer (`strided_ptr` checked), and this task's alone.
+                        unsafe { *dst.add(i * sx) = v };
+                    }
                 }
             }
         }
