@@ -458,8 +458,8 @@ fn dilated(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: &mut [f32]) {
     let xs = [n, cin, xd, mh.input, mw.input];
     let ys = [n, cout, yd, mh.output, mw.output];
     let mosaic = Plan::new(&g, xs, [cout, cin, p.k[0], 3, 3], ys);
-    // Every mosaic input value outside the phases is a zero the convolution reads; every
-    // mosaic output value is written by `tiles`.
+    // Every mosaic input value outside the phases is a zero the convolution reads (zeroed
+    // here); every mosaic output value is written by `tiles` (not).
     let mut xm = take_buffer(xs.iter().product());
     let (plane_in, mosaic_in) = (xh * xw, mh.input * mw.input);
     let planes = DisjointOut::new(&mut xm);
@@ -476,7 +476,7 @@ fn dilated(p: &Plan<'_>, x: &[f32], u: &[f32], b: &[f32], out: &mut [f32]) {
             }
         }
     });
-    let mut ym = take_buffer(ys.iter().product());
+    let mut ym = take_buffer_to_overwrite(ys.iter().product());
     tiles(&mosaic, &xm, u, b, &mut ym);
     let (plane_out, mosaic_out) = (yh * yw, mh.output * mw.output);
     let planes = DisjointOut::new(out);
@@ -510,17 +510,25 @@ fn take_buffer(len: usize) -> Vec<f32> {
 }
 
 /// `len` values in a kept buffer (or a new one), whatever an earlier call left there: for
-/// buffers the caller writes whole.
+/// buffers the caller writes whole. The longest kept one: a call's buffers differ in size (the
+/// hourglasses' 4 MB of gathered phases, 1 MB of partial sums), and taking them in the wrong
+/// order zero-filled 3 MB a call to lengthen the shorter one.
 fn take_buffer_to_overwrite(len: usize) -> Vec<f32> {
-    let mut v = BUFFERS.lock().unwrap_or_else(|p| p.into_inner()).pop().unwrap_or_default();
+    if len == 0 {
+        return Vec::new();
+    }
+    let mut kept = BUFFERS.lock().unwrap_or_else(|p| p.into_inner());
+    let longest = (0..kept.len()).max_by_key(|&i| kept[i].len());
+    let mut v = longest.map(|i| kept.swap_remove(i)).unwrap_or_default();
+    drop(kept);
     v.resize(len, 0.0);
     v
 }
 
-/// Keeps `v` for a later call (at most four: two calls at once).
+/// Keeps `v` for a later call (at most four: two calls at once; not an empty one).
 fn give_back(v: Vec<f32>) {
     let mut kept = BUFFERS.lock().unwrap_or_else(|p| p.into_inner());
-    if kept.len() < 4 {
+    if kept.len() < 4 && v.capacity() > 0 {
         kept.push(v);
     }
 }
