@@ -1217,7 +1217,9 @@ mod tests {
         assert!(!plan([1, 12, 3, 3, 3], &geometry(1, 1, false, true)), "one output channel");
         assert!(!plan([12, 12, 1, 3, 3], &geometry(1, 1, false, true)), "12 (input channel, D tap) pairs");
         assert!(!plan([12, 5, 3, 3, 3], &geometry(1, 1, false, true)), "15 pairs");
-        assert!(!plan([12, 12, 3, 3, 3], &geometry(2, 1, false, true)), "stride 2 over 3 taps: phases of 1 tap");
+        assert!(!plan([12, 12, 3, 3, 3], &geometry(2, 1, false, true)), "stride 2 over 3 taps: phases of 2 and 1");
+        assert!(plan([12, 12, 3, 3, 3], &geometry(2, 1, true, true)), "transposed, phases of 2 and 1");
+        assert!(!plan([12, 12, 2, 2, 2], &geometry(2, 0, true, true)), "stride 2 over 2 taps: phases of 1 tap only");
         let hourglass = |transposed| Conv3dGeometry { strides: [3; 3], ..geometry(1, 2, transposed, true) };
         let taken = |xs: [usize; 5], ws: [usize; 5], g: &Conv3dGeometry| {
             let p = Plan::new(g, xs, ws, g.output_shape(xs, ws).unwrap());
@@ -1322,7 +1324,7 @@ mod tests {
     /// hourglasses' 7^3 / 3 pair with pads 2, a stride per axis with kernels of 5 (phases of 3
     /// and 2 taps), unequal pads, pads wider than the stride, transposed output padding, a
     /// transposed stride 1 (one phase), outputs narrower than a chunk and wider than one, a D
-    /// stride of 1 under an (H, W) stride, batches.
+    /// stride of 1 under an (H, W) stride, batches, phases of one tap (F(2, 1)).
     #[test]
     #[cfg(target_arch = "x86_64")]
     #[cfg_attr(not(tes_host_avx2), ignore = "not run: this CPU has no AVX2")]
@@ -1343,6 +1345,11 @@ mod tests {
             ([1, 6, 3, 6, 20], [6, 3, 3, 5, 4], with([2, 2, 2], [1, 2, 1], [1, 2, 1], [1, 1, 0], true)),
             ([2, 6, 2, 5, 37], [6, 4, 3, 7, 8], with([1, 3, 3], [1, 2, 3], [1, 2, 1], [0, 2, 1], true)),
             ([1, 4, 4, 6, 9], [4, 5, 3, 3, 3], with([1; 3], [1; 3], [1; 3], [0; 3], true)),
+            // The authors' DSEC hourglasses' transposed convolution, output padding 1 (phases of
+            // 2 and 1 tap: F(2, 1) for the latter), and one of 1 to 3 taps per phase.
+            ([1, 8, 3, 6, 21], [8, 6, 3, 3, 3], with([2; 3], [1; 3], [1; 3], [1; 3], true)),
+            ([1, 8, 3, 5, 12], [8, 5, 3, 7, 5], with([1, 3, 2], [1, 2, 1], [1, 0, 2], [0, 1, 1], true)),
+            ([1, 5, 4, 9, 17], [6, 5, 3, 5, 3], with([1, 2, 1], [1, 0, 1], [1, 1, 0], [0; 3], false)),
         ] {
             check_winograd(xs, ws, g);
         }

@@ -64,9 +64,14 @@ pub(super) fn applies(g: &Conv3dGeometry, k: [usize; 3], cin: usize, cout: usize
 }
 
 /// `G g`, one axis of the weight transform: F(2, 3) (`G` above) maps 3 taps to 4 values,
-/// F(2, 2) (`G = [1 0; 1 1; 0 1]`) 2 taps to 3.
+/// F(2, 2) (`G = [1 0; 1 1; 0 1]`) 2 taps to 3, F(2, 1) (`G = [1; 1]`, the direct product of
+/// a polyphase phase with one tap) 1 to 2.
 fn weight_axis(taps: usize, g: [f32; 3]) -> [f32; 4] {
-    if taps == 3 { [g[0], 0.5 * (g[0] + g[1] + g[2]), 0.5 * (g[0] - g[1] + g[2]), g[2]] } else { [g[0], g[0] + g[1], g[1], 0.0] }
+    match taps {
+        3 => [g[0], 0.5 * (g[0] + g[1] + g[2]), 0.5 * (g[0] - g[1] + g[2]), g[2]],
+        2 => [g[0], g[0] + g[1], g[1], 0.0],
+        _ => [g[0], g[0], 0.0, 0.0],
+    }
 }
 
 /// `U = G_H g G_W^T` of every (output channel, input channel, D tap) as
@@ -114,9 +119,11 @@ struct KeptTransform {
 }
 
 static KEPT: Mutex<Vec<KeptTransform>> = Mutex::new(Vec::new());
-/// At most this many values kept (weights and transforms), ~128 MB: the authors' DSEC network
-/// needs about a fifth of it.
-const KEPT_VALUES: usize = 32 << 20;
+/// At most this many values kept (weights and transforms), 32 MB: the MVSEC network's are ~14
+/// MB. The authors' DSEC network's would be ~50 MB; there its convolutions are large enough that
+/// transforming their weights again is a small part of each, and its peak memory (1.8-1.9 GB at
+/// 480 x 640) is what counts.
+const KEPT_VALUES: usize = 8 << 20;
 
 /// The transformed weights of `p` and `w`: kept ones where the same weights were transformed
 /// before, else `make()`'s, then kept (the oldest dropped past [`KEPT_VALUES`]).
@@ -187,8 +194,13 @@ impl Job<'_> {
         match self.kind {
             (3, 3) => task::<3, 3>(self, out, tile, scratch),
             (3, 2) => task::<3, 2>(self, out, tile, scratch),
+            (3, 1) => task::<3, 1>(self, out, tile, scratch),
             (2, 3) => task::<2, 3>(self, out, tile, scratch),
-            _ => task::<2, 2>(self, out, tile, scratch),
+            (2, 2) => task::<2, 2>(self, out, tile, scratch),
+            (2, 1) => task::<2, 1>(self, out, tile, scratch),
+            (1, 3) => task::<1, 3>(self, out, tile, scratch),
+            (1, 2) => task::<1, 2>(self, out, tile, scratch),
+            _ => task::<1, 1>(self, out, tile, scratch),
         }
     }
 }
@@ -220,15 +232,16 @@ struct AxisPhase {
 }
 
 /// The phases of (H, W) where [`polyphase`] computes the convolution: a stride over 1 or a
-/// transposition, no dilation, and 2 or 3 taps in every phase.
+/// transposition, no dilation, and 2 or 3 taps in every phase (1 to 3 for a transposed one,
+/// some with 2 or more).
 fn polyphase_axes(g: &Conv3dGeometry, k: [usize; 3]) -> Option<[Vec<AxisPhase>; 2]> {
     if g.dilations != [1, 1, 1] || !(g.transposed || g.strides[1] > 1 || g.strides[2] > 1) {
         return None;
     }
     let axis = |a: usize| -> Option<Vec<AxisPhase>> {
         let (s, k, p) = (g.strides[a], k[a], g.pads_begin[a]);
-        let taps = |first: usize| k.checked_sub(first).map(|n| n.div_ceil(s)).filter(|t| (2..=3).contains(t));
-        (0..s)
+        let taps = |first: usize| k.checked_sub(first).map(|n| n.div_ceil(s)).filter(|t| (1..=3).contains(t));
+        let phases: Option<Vec<AxisPhase>> = (0..s)
             .map(|r| {
                 if g.transposed {
                     let k0 = (r + p) % s;
@@ -239,7 +252,13 @@ fn polyphase_axes(g: &Conv3dGeometry, k: [usize; 3]) -> Option<[Vec<AxisPhase>; 
                     Some(AxisPhase { taps: taps(r)?, first: r, step: s as isize, pad: 0, offset: r as isize - p as isize, outputs: 0 })
                 }
             })
-            .collect()
+            .collect();
+        // A phase of one tap is a direct product (F(2, 1)). A transposed convolution's phases
+        // write their own outputs, and those of the authors' DSEC hourglasses (3 taps, stride
+        // 2: phases of 2 and 1) ran 1.3-1.4x the direct kernel; a convolution's phases each
+        // add a partial sum of the whole output, and there they ran 0.8-0.9x (`conv3d_probe`).
+        let least = if g.transposed { 1 } else { 2 };
+        phases.filter(|p| p.iter().all(|ph| ph.taps >= least) && p.iter().any(|ph| ph.taps >= 2))
     };
     Some([axis(1)?, axis(2)?])
 }
@@ -603,25 +622,26 @@ fn task<const TH: usize, const TW: usize>(job: &Job<'_>, out: DisjointOut, (n, t
 }
 
 /// `B^T d` along one axis: F(2, 3) reads 4 values (`B^T` above), F(2, 2) 3 (`B^T = [1 -1 0;
-/// 0 1 0; 0 -1 1]`).
+/// 0 1 0; 0 -1 1]`), F(2, 1) 2 (`B = I`).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 fn input_axis<const T: usize>(d: [__m256; 4]) -> [__m256; 4] {
-    if T == 3 {
-        [_mm256_sub_ps(d[0], d[2]), _mm256_add_ps(d[1], d[2]), _mm256_sub_ps(d[2], d[1]), _mm256_sub_ps(d[1], d[3])]
-    } else {
-        [_mm256_sub_ps(d[0], d[1]), d[1], _mm256_sub_ps(d[2], d[1]), d[3]]
+    match T {
+        3 => [_mm256_sub_ps(d[0], d[2]), _mm256_add_ps(d[1], d[2]), _mm256_sub_ps(d[2], d[1]), _mm256_sub_ps(d[1], d[3])],
+        2 => [_mm256_sub_ps(d[0], d[1]), d[1], _mm256_sub_ps(d[2], d[1]), d[3]],
+        _ => d,
     }
 }
 
-/// `A^T m` along one axis: F(2, 3) (`A^T` above) and F(2, 2) (`A^T = [1 1 0; 0 1 1]`).
+/// `A^T m` along one axis: F(2, 3) (`A^T` above), F(2, 2) (`A^T = [1 1 0; 0 1 1]`), F(2, 1)
+/// (`A = I`).
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 fn output_axis<const T: usize>(m: [__m256; 4]) -> [__m256; 2] {
-    if T == 3 {
-        [_mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]), _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3])]
-    } else {
-        [_mm256_add_ps(m[0], m[1]), _mm256_add_ps(m[1], m[2])]
+    match T {
+        3 => [_mm256_add_ps(_mm256_add_ps(m[0], m[1]), m[2]), _mm256_sub_ps(_mm256_sub_ps(m[1], m[2]), m[3])],
+        2 => [_mm256_add_ps(m[0], m[1]), _mm256_add_ps(m[1], m[2])],
+        _ => [m[0], m[1]],
     }
 }
 
