@@ -119,14 +119,20 @@ struct KeptTransform {
 }
 
 static KEPT: Mutex<Vec<KeptTransform>> = Mutex::new(Vec::new());
-/// At most this many values kept (weights and transforms), 32 MB: the MVSEC network's are ~14
-/// MB. The authors' DSEC network's would be ~50 MB; there its convolutions are large enough that
-/// transforming their weights again is a small part of each, and its peak memory (1.8-1.9 GB at
-/// 480 x 640) is what counts.
+/// At most this many values kept (weights and transforms), 32 MB: the MVSEC network's are ~4
+/// MB. Past it nothing more is kept and nothing is dropped.
 const KEPT_VALUES: usize = 8 << 20;
+/// Transforms are kept where they are at least this share of the call's multiply-adds (where
+/// transforming again is a few per cent of the call): the MVSEC hourglasses' (1.4e-3; keeping
+/// them bought 4-5 ms a frame), encoders' (3.1e-4) and inner 3D ones' (7e-4). Not the authors'
+/// DSEC network's (2e-6 to 1.4e-4): keeping those left its frame where it was and raised its
+/// peak memory at 480 x 640 by 120-145 MB (1,842 -> 1,960-1,988 MiB, even with only 4 MB kept:
+/// the heap fragments around kept entries of that size).
+const KEPT_SHARE: f64 = 2e-4;
 
 /// The transformed weights of `p` and `w`: kept ones where the same weights were transformed
-/// before, else `make()`'s, then kept (the oldest dropped past [`KEPT_VALUES`]).
+/// before, else `make()`'s, then kept if they are worth it ([`KEPT_SHARE`]) and there is room
+/// ([`KEPT_VALUES`]; an entry of the same call whose weights changed is replaced).
 fn kept_transform(p: &Plan<'_>, w: &[f32], make: impl FnOnce() -> Vec<Vec<f32>>) -> Arc<Vec<Vec<f32>>> {
     let key = (w.as_ptr() as usize, w.len(), *p.g, p.k, p.cin, p.cout);
     let same = |k: &KeptTransform| k.key == key && k.weights.iter().zip(w).all(|(a, b)| *a == b.to_bits());
@@ -134,15 +140,16 @@ fn kept_transform(p: &Plan<'_>, w: &[f32], make: impl FnOnce() -> Vec<Vec<f32>>)
         return Arc::clone(&k.transformed);
     }
     let transformed = Arc::new(make());
+    let values: usize = transformed.iter().map(Vec::len).sum();
+    let multiply_adds = p.y.iter().product::<usize>() as f64 * (p.cin * p.taps_per_channel()) as f64;
+    if (values as f64) < KEPT_SHARE * multiply_adds {
+        return transformed;
+    }
     let entry = KeptTransform { key, weights: w.iter().map(|v| v.to_bits()).collect(), transformed: Arc::clone(&transformed) };
     let size = |k: &KeptTransform| k.weights.len() + k.transformed.iter().map(Vec::len).sum::<usize>();
     let mut kept = KEPT.lock().unwrap_or_else(|e| e.into_inner());
     kept.retain(|k| k.key != key);
-    let mut total = kept.iter().map(size).sum::<usize>() + size(&entry);
-    while total > KEPT_VALUES && !kept.is_empty() {
-        total -= size(&kept.remove(0));
-    }
-    if total <= KEPT_VALUES {
+    if kept.iter().map(size).sum::<usize>() + size(&entry) <= KEPT_VALUES {
         kept.push(entry);
     }
     transformed
