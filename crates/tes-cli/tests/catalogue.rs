@@ -529,7 +529,10 @@ fn check_failure(out: &Output, expect: &[&str]) -> Result<(), String> {
             problems.push(format!("panic text {bad:?}"));
         }
     }
-    let lines = err.lines().filter(|l| !l.trim().is_empty()).count();
+    // Where the ONNX Runtime library was found by searching (not ORT_DYLIB_PATH), a line says
+    // where: information, not part of the error.
+    let found_ort = |l: &str| l.starts_with("ONNX Runtime: ") && l.contains(" (from ");
+    let lines = err.lines().filter(|l| !l.trim().is_empty() && !found_ort(l)).count();
     if lines != 1 {
         problems.push(format!("{lines} lines on stderr, expected one"));
     }
