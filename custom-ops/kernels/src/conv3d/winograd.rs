@@ -2,7 +2,8 @@
 //! stride-1, 3 x 3 (x kD) convolutions, the taps along D summed directly: the 3D-Conv and
 //! hourglass 3 x 3 x 3 convolutions of the cost-volume aggregation (Table B1) and the
 //! encoders' 3 x 3 ones as depth-1 convolutions, their dilated last stage included
-//! ([`dilated`]).
+//! ([`dilated`]); and for the hourglasses' strided and transposed 7^3 convolutions, split into
+//! stride-1 phases of 2 or 3 taps on F(2 x 2, th x tw) tiles ([`polyphase`]).
 //!
 //! For a 4 x 4 input tile `d` and a 3 x 3 kernel slice `g`, the 2 x 2 outputs are
 //!
@@ -213,7 +214,7 @@ impl Job<'_> {
 }
 
 /// One axis of a strided or transposed convolution split into its phases (the polyphase
-/// decomposition), each a stride-1 convolution of 2 or 3 taps that F(2, 2) or F(2, 3) runs.
+/// decomposition), each a stride-1 convolution of 1 to 3 taps that F(2, 1) to F(2, 3) runs.
 ///
 /// Stride `s`, kernel `k`, pad `p`. A convolution's output `z` reads `x[s z - p + kk]`; the taps
 /// `kk = r + s b` of residue `r` read `X_r[z + b]` with `X_r[j] = x[s j + r - p]`: phase `r` is
@@ -224,7 +225,7 @@ impl Job<'_> {
 /// taps reversed and pad `t - 1 - c`, and writes the outputs `r, r + s, ...`.
 #[derive(Debug, Clone, Copy)]
 struct AxisPhase {
-    /// Its taps, 2 or 3.
+    /// Its taps, 1 to 3.
     taps: usize,
     /// The kernel index of its tap `b` is `first + b step`.
     first: usize,
