@@ -202,10 +202,14 @@ impl Model {
         }
         let intra = options.intra_threads.max(1);
         let ort_config = match backend {
-            Backend::Ort => Some(crate::ort_env::environment(options.ort_library.as_deref())?),
+            Backend::Ort => Some(crate::engine::OrtConfig {
+                env: crate::ort_env::environment(options.ort_library.as_deref())?,
+                intra_threads: intra,
+                custom_ops: false,
+                profile: options.ort_profile.clone(),
+            }),
             Backend::Tract => None,
-        }
-        .map(|env| (env, intra, options.ort_profile.clone()));
+        };
         let expose = if options.trace { named_intermediates(&m.config) } else { &[] };
         let plan = Plan::compile(pkg, options.mode, ort_config, expose)?;
         let pool = rayon::ThreadPoolBuilder::new()

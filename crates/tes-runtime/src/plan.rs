@@ -69,12 +69,12 @@ pub(crate) struct Plan {
 
 impl Plan {
     /// Compiles the package's plan (`split`) or its fused graph (`fused`): on ONNX Runtime with
-    /// `ort_config = (environment, intra-op threads, profile directory)`, else on tract. Every tensor of `expose` that a
+    /// `ort` (its `custom_ops` set here, per graph), else on tract. Every tensor of `expose` that a
     /// graph produces becomes one of its outputs (for traces).
     pub fn compile(
         pkg: &Package,
         mode: Mode,
-        ort_config: Option<(ort::environment::Environment, usize, Option<std::path::PathBuf>)>,
+        ort: Option<OrtConfig>,
         expose: &[&str],
     ) -> Result<Plan> {
         let m = &pkg.manifest;
@@ -95,7 +95,7 @@ impl Plan {
                     bytes = tes_model::graph::encode_model(&proto);
                 }
             }
-            if ort_config.is_some() {
+            if ort.is_some() {
                 // The 2D convolutions the kernel runs by Winograd (the encoders' 24-84 channel
                 // ones) are faster there than ONNX Runtime's own on planes of 64 x 64 or more,
                 // slower on small ones (docs/runtime.md). After `expose`: a tensor that is a
@@ -111,9 +111,9 @@ impl Plan {
             // convert` lowered and the 2D ones lowered here: a graph that imports domain `tes`
             // gets its ops.
             let tes_ops = proto.opset_import.iter().any(|o| o.domain == "tes");
-            Ok(match &ort_config {
-                Some((env, threads, profile)) => Graph::Ort(OrtGraph::new(
-                    OrtConfig { env: env.clone(), intra_threads: *threads, custom_ops: tes_ops, profile: profile.clone() },
+            Ok(match &ort {
+                Some(config) => Graph::Ort(OrtGraph::new(
+                    OrtConfig { custom_ops: tes_ops, ..config.clone() },
                     bytes,
                     file.to_string(),
                 )?),
