@@ -205,7 +205,7 @@ impl Model {
             Backend::Ort => Some(crate::engine::OrtConfig {
                 env: crate::ort_env::environment(options.ort_library.as_deref())?,
                 intra_threads: intra,
-                custom_ops: false,
+                custom_ops: false, // set per graph by `Plan::compile`: whether it imports domain `tes`
                 profile: options.ort_profile.clone(),
             }),
             Backend::Tract => None,

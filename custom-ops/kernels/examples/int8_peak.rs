@@ -19,7 +19,7 @@ mod peak {
 
     /// fp32: `vfmadd231ps`, 8 multiply-adds each; 10 accumulators cover the FMA latency on 2 ports.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn fp32(iters: usize) -> (usize, i64) {
+    pub unsafe fn fp32(iters: usize) -> usize {
         let (a, b) = (_mm256_set1_ps(black_box(1.000_001)), _mm256_set1_ps(black_box(0.999_999)));
         let mut c = [_mm256_setzero_ps(); 10];
         for _ in 0..iters {
@@ -37,13 +37,13 @@ mod peak {
                 options(nomem, nostack),
             ) };
         }
-        let s = c.iter().fold(_mm256_setzero_ps(), |s, &v| _mm256_add_ps(s, v));
-        (iters * 10 * 8, _mm256_cvtss_f32(s) as i64)
+        black_box(c);
+        iters * 10 * 8
     }
 
     /// u8 x s8: `vpmaddubsw` + `vpmaddwd` (by ones) + `vpaddd`, 32 multiply-adds per triple.
     #[target_feature(enable = "avx2")]
-    pub unsafe fn u8s8(iters: usize) -> (usize, i64) {
+    pub unsafe fn u8s8(iters: usize) -> usize {
         let (a, b) = (_mm256_set1_epi8(black_box(3)), _mm256_set1_epi8(black_box(-2)));
         let ones = _mm256_set1_epi16(1);
         let mut c = [_mm256_setzero_si256(); 5];
@@ -64,13 +64,15 @@ mod peak {
                 options(nomem, nostack),
             ) };
         }
-        let s = c.iter().fold(_mm256_setzero_si256(), |s, &v| _mm256_add_epi32(s, v));
-        (iters * 5 * 32, _mm256_cvtsi256_si32(s) as i64)
+        black_box(c);
+        iters * 5 * 32
     }
 
-    /// s16 x s16: `vpmaddwd` + `vpaddd`, 16 multiply-adds per pair.
+    /// s16 x s16: `vpmaddwd` + `vpaddd`, 16 multiply-adds per pair. (The same registers as
+    /// [`u8s8`] without its first instruction; `asm!` takes its template and operands as
+    /// literals, so the two lists are written out.)
     #[target_feature(enable = "avx2")]
-    pub unsafe fn s16(iters: usize) -> (usize, i64) {
+    pub unsafe fn s16(iters: usize) -> usize {
         let (a, b) = (_mm256_set1_epi16(black_box(3)), _mm256_set1_epi16(black_box(-2)));
         let mut c = [_mm256_setzero_si256(); 5];
         for _ in 0..iters {
@@ -88,8 +90,8 @@ mod peak {
                 options(nomem, nostack),
             ) };
         }
-        let s = c.iter().fold(_mm256_setzero_si256(), |s, &v| _mm256_add_epi32(s, v));
-        (iters * 5 * 16, _mm256_cvtsi256_si32(s) as i64)
+        black_box(c);
+        iters * 5 * 16
     }
 }
 
@@ -104,8 +106,8 @@ fn main() {
         println!("this CPU has no AVX2 + FMA: nothing to measure");
         return;
     }
-    let vnni = is_x86_feature_detected!("avx512vnni");
-    type Kernel = unsafe fn(usize) -> (usize, i64);
+    let vnni = is_x86_feature_detected!("avx512vnni") || is_x86_feature_detected!("avxvnni");
+    type Kernel = unsafe fn(usize) -> usize;
     let kernels: [(&str, Kernel); 3] = [("fp32 FMA", peak::fp32), ("u8 x s8 (AVX2)", peak::u8s8), ("s16 x s16 (AVX2)", peak::s16)];
     let iters = 50_000_000;
     let mut rates = Vec::new();
@@ -115,17 +117,15 @@ fn main() {
         for _ in 0..5 {
             let t0 = Instant::now();
             // SAFETY: AVX2 and FMA were detected above.
-            let r: Vec<(usize, i64)> = (0..threads).into_par_iter().map(|_| unsafe { k(iters) }).collect();
+            macs = (0..threads).into_par_iter().map(|_| unsafe { k(iters) }).sum::<usize>();
             best = best.min(t0.elapsed().as_secs_f64());
-            macs = r.iter().map(|v| v.0).sum::<usize>();
-            std::hint::black_box(r);
         }
         let rate = macs as f64 / best / 1e9;
         rates.push(rate);
         println!("{name}: {rate:.1} G multiply-adds/s on {threads} threads ({:.2}x fp32)", rate / rates[0]);
     }
     println!(
-        "AVX-512 VNNI (vpdpbusd, one instruction per 4 u8 x s8 products): {}",
+        "VNNI (AVX-512 VNNI or AVX-VNNI: vpdpbusd, one instruction per 32 u8 x s8 products): {}",
         if vnni { "present, not measured by this probe" } else { "not on this CPU: not run" }
     );
 }
