@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from tes_export import synth
+from tes_export import families, synth
 from tes_export.ops import spatial_warp
 
 SMALL = synth.SynthConfig(height=48, width=64, duration_s=1.0)
@@ -73,9 +73,10 @@ def corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
 
 
-def event_correlations(seq: synth.SynthSequence, offset_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def event_correlations(seq: synth.SynthSequence, offsets_px=(0.0,)) -> tuple[np.ndarray, np.ndarray]:
     """Per window with >= 200 left events: the correlation of the blurred signed event-count
-    images, left against right resampled at x - (d + ``offset_px``), and left against right as is."""
+    images, left against right resampled at x - (d + offset) for each offset ([offsets, windows]),
+    and left against right as is ([windows])."""
     cfg, gt = seq.config, seq.gt
     shifted, unshifted = [], []
     for j, t1 in enumerate(gt.timestamps_us):
@@ -83,16 +84,16 @@ def event_correlations(seq: synth.SynthSequence, offset_px: float = 0.0) -> tupl
         right = count_image(seq.right, t1 - cfg.window_us, t1, cfg.height, cfg.width)
         if np.abs(left).sum() < 200:
             continue
-        d = gt.disparity[j] + offset_px
-        right_at_left = warp(right, -d, np.zeros_like(d))
-        shifted.append(corr(blur(left), blur(right_at_left)))
-        unshifted.append(corr(blur(left), blur(right)))
-    return np.array(shifted), np.array(unshifted)
+        left_b = blur(left)
+        shifted.append([corr(left_b, blur(warp(right, -(gt.disparity[j] + o), np.zeros_like(gt.disparity[j]))))
+                        for o in offsets_px])
+        unshifted.append(corr(left_b, blur(right)))
+    return np.array(shifted).reshape(-1, len(offsets_px)).T, np.array(unshifted)
 
 
 def test_left_events_shifted_by_disparity_match_right_events(seq):
     """Signed event-count images: left vs right resampled at x - d correlate, unshifted do not."""
-    shifted, unshifted = event_correlations(seq)
+    (shifted,), unshifted = event_correlations(seq)
     assert len(shifted) >= 10
     assert shifted.mean() > 0.4, shifted
     assert shifted.mean() > unshifted.mean() + 0.3, (shifted, unshifted)
@@ -105,23 +106,19 @@ def test_training_family_events_match_disparity_with_near_planes_and_side_walls(
     family's): over four sequences the events agree with the ground truth (right events resampled
     at x - d correlate with the left ones, far better than unshifted or at d +- 3 px), and as well
     with the shares as without them, so those scenes' ground truth is as consistent as the rest."""
-    from tes_export import families
-
     shares = dataclasses.replace(SMALL, near_back_plane_p=0.8, side_walls_p=1.0)
     pooled = {}
     for name, base in (("plain", SMALL), ("shares", shares)):
-        seqs = [families.simulate("randomized", base, 5, i) for i in range(4)]
-        runs = [event_correlations(q) for q in seqs]
-        shifted = np.concatenate([r[0] for r in runs])
+        runs = [event_correlations(families.simulate("randomized", base, 5, i), (0.0, 3.0, -3.0)) for i in range(4)]
+        (shifted, *wrong) = np.concatenate([r[0] for r in runs], axis=1)
         unshifted = np.concatenate([r[1] for r in runs])
         assert len(shifted) >= 30, (name, len(shifted))
         assert shifted.mean() > unshifted.mean() + 0.2, (name, shifted, unshifted)
         assert (shifted > unshifted).mean() >= 0.85, (name, shifted, unshifted)
         # Textures correlate over a few pixels: a 3 px error is far less alike, not unalike.
-        for off in (3.0, -3.0):
-            wrong = np.concatenate([event_correlations(q, off)[0] for q in seqs])
-            assert shifted.mean() > wrong.mean() + 0.08, (name, off, shifted, wrong)
-            assert (shifted > wrong).mean() >= 0.8, (name, off, shifted, wrong)
+        for w in wrong:
+            assert shifted.mean() > w.mean() + 0.08, (name, shifted, w)
+            assert (shifted > w).mean() >= 0.8, (name, shifted, w)
         pooled[name] = shifted.mean()
     assert pooled["shares"] > 0.8 * pooled["plain"], pooled
 
